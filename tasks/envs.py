@@ -1,0 +1,224 @@
+"""The env factory: N parallel envs of a task behind one batched, torch-facing interface.
+
+Every task, whatever its simulator, is seen through the same contract:
+- reward is sparse, 1.0 on a step where the task reports success and 0.0 otherwise;
+- an episode ends at first success (the paper's setting) unless ``terminate_on_success`` is off,
+  and is truncated at the task's horizon;
+- a finished env is reset in the same ``step`` call (its true last observation is returned in
+  ``final_obs``, so learners can bootstrap through truncation);
+- every finished episode is reported with both "success at any step" and "success at the end".
+
+Seeding is deterministic: episode k of env i starts from a seed derived from (seed, i, k), so
+the same seed gives the same episodes regardless of how the envs are stepped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec, get_task, suite_module
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One finished episode.
+
+    Args:
+        env_index: which of the N envs ran it.
+        seed: the seed its reset used.
+        success_once: the task reported success at some step.
+        success_at_end: the task reported success at the last step.
+        episode_return: sum of sparse rewards.
+        length: simulator steps.
+        truncated: ended by the horizon rather than by success.
+    """
+
+    env_index: int
+    seed: int
+    success_once: bool
+    success_at_end: bool
+    episode_return: float
+    length: int
+    truncated: bool
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class StepResult:
+    """What ``VecTaskEnv.step`` returns; tensors are batched over envs (first dim N).
+
+    ``obs`` is the observation to act on next (already reset for finished envs);
+    ``final_obs`` equals ``obs`` except for finished envs, where it is the episode's last one.
+    """
+
+    obs: torch.Tensor
+    reward: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    success: torch.Tensor
+    final_obs: torch.Tensor
+    episodes: list[EpisodeResult]
+
+    @property
+    def done(self) -> torch.Tensor:
+        return self.terminated | self.truncated
+
+
+def episode_seed(seed: int, env_index: int, episode: int) -> int:
+    """A well-mixed 31-bit seed for episode ``episode`` of env ``env_index`` under ``seed``."""
+    return int(np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0] >> 1)
+
+
+class SparseSuccessEnv(gym.Wrapper):
+    """One env with the project's episode contract (see the module docstring)."""
+
+    def __init__(self, env: gym.Env, horizon: int, terminate_on_success: bool = True):
+        super().__init__(env)
+        self.horizon = horizon
+        self.terminate_on_success = terminate_on_success
+        self._t = 0
+        self._success_once = False
+        self._return = 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._t, self._success_once, self._return = 0, False, 0.0
+        return np.asarray(obs, dtype=np.float32), info
+
+    def step(self, action):
+        obs, _, _, _, info = self.env.step(action)
+        success = bool(info["success"])
+        self._t += 1
+        self._success_once |= success
+        reward = float(success)
+        self._return += reward
+        terminated = success and self.terminate_on_success
+        truncated = not terminated and self._t >= self.horizon
+        info = dict(info, success=success, success_once=self._success_once)
+        if terminated or truncated:
+            info["episode"] = dict(success_once=self._success_once, success_at_end=success,
+                                   episode_return=self._return, length=self._t, truncated=truncated)
+        return np.asarray(obs, dtype=np.float32), reward, terminated, truncated, info
+
+
+class VecTaskEnv:
+    """N envs of one task, stepped in this process, with torch tensors in and out.
+
+    Args:
+        spec: the task.
+        envs: single envs already wrapped in ``SparseSuccessEnv``.
+        seed: the run's seed; episode seeds derive from it (``episode_seed``).
+    """
+
+    def __init__(self, spec: TaskSpec, envs: list[SparseSuccessEnv], seed: int):
+        self.spec = spec
+        self.envs = envs
+        self.seed = seed
+        self.num_envs = len(envs)
+        self.obs_dim = spec.obs_dim
+        self.act_dim = spec.act_dim
+        self.horizon = spec.horizon
+        self.episode_counts = [0] * self.num_envs
+        self.current_seeds = [0] * self.num_envs
+        self._obs = np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
+
+    def _reset_one(self, i: int, seed: int | None = None) -> np.ndarray:
+        if seed is None:
+            seed = episode_seed(self.seed, i, self.episode_counts[i])
+            self.episode_counts[i] += 1
+        self.current_seeds[i] = seed
+        obs, _ = self.envs[i].reset(seed=seed)
+        if obs.shape != (self.obs_dim,):
+            raise BenchError(f"{self.spec.id}: env returned obs of shape {obs.shape}, "
+                             f"the registry says ({self.obs_dim},)")
+        self._obs[i] = obs
+        return obs
+
+    def reset(self) -> torch.Tensor:
+        """Start a new episode in every env (seeds continue the deterministic sequence)."""
+        for i in range(self.num_envs):
+            self._reset_one(i)
+        return torch.from_numpy(self._obs.copy())
+
+    def reset_envs(self, indices: list[int], seeds: list[int]) -> torch.Tensor:
+        """Reset chosen envs with explicit seeds (fixed evaluation seeds); returns all obs."""
+        for i, s in zip(indices, seeds, strict=True):
+            self._reset_one(i, int(s))
+        return torch.from_numpy(self._obs.copy())
+
+    def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
+        actions = np.asarray(actions.detach().cpu() if torch.is_tensor(actions) else actions,
+                             dtype=np.float32)
+        if actions.shape != (self.num_envs, self.act_dim):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.act_dim)}, got {actions.shape}")
+        actions = np.clip(actions, -1.0, 1.0)
+        n = self.num_envs
+        reward, success = np.zeros(n, np.float32), np.zeros(n, bool)
+        terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
+        final_obs = np.empty_like(self._obs)
+        episodes = []
+        for i, env in enumerate(self.envs):
+            obs, reward[i], terminated[i], truncated[i], info = env.step(actions[i])
+            success[i] = info["success"]
+            final_obs[i] = obs
+            if terminated[i] or truncated[i]:
+                episodes.append(EpisodeResult(env_index=i, seed=self.current_seeds[i], **info["episode"]))
+                obs = self._reset_one(i)
+            self._obs[i] = obs
+        return StepResult(
+            obs=torch.from_numpy(self._obs.copy()), reward=torch.from_numpy(reward),
+            terminated=torch.from_numpy(terminated), truncated=torch.from_numpy(truncated),
+            success=torch.from_numpy(success), final_obs=torch.from_numpy(final_obs),
+            episodes=episodes,
+        )
+
+    def state_dict(self) -> dict:
+        """Episode counters, enough to continue the seed sequence after a restart."""
+        return {"seed": self.seed, "episode_counts": list(self.episode_counts)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.seed, self.episode_counts = state["seed"], list(state["episode_counts"])
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
+             model_split: str = "target") -> SparseSuccessEnv:
+    """One env of ``task`` with the project's episode contract."""
+    spec = get_task(task) if isinstance(task, str) else task
+    raw = suite_module(spec.suite).make_env(spec, model_split=model_split)
+    return SparseSuccessEnv(raw, spec.horizon, terminate_on_success)
+
+
+def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,
+                 model_split: str = "target") -> VecTaskEnv:
+    """N parallel envs of ``task`` (CPU simulation), seeded deterministically from ``seed``.
+
+    Args:
+        task: a registry id or spec.
+        num_envs: how many envs.
+        seed: the run's seed.
+        terminate_on_success: end episodes at first success (the paper's setting).
+        model_split: object variants, for tasks that have them: "target" (held-out objects,
+            online refinement), "source" (the demonstrations' objects) or "all".
+    """
+    if num_envs < 1:
+        raise BenchError(f"num_envs must be >= 1, got {num_envs}")
+    spec = get_task(task) if isinstance(task, str) else task
+    envs = [make_env(spec, terminate_on_success, model_split) for _ in range(num_envs)]
+    return VecTaskEnv(spec, envs, seed)

@@ -1,0 +1,105 @@
+"""ManiSkill3 suite: availability checks and single CPU-sim envs with flat state observations."""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+
+import gymnasium as gym
+import numpy as np
+
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec
+from tasks.vulkan import ensure_vulkan, explain_vulkan_failure
+
+SPLIT_ENV_IDS = {"TurnFaucet-v1": "BenchTurnFaucet-v1"}
+
+
+@functools.lru_cache(maxsize=1)
+def import_maniskill():
+    """Import ManiSkill3 after choosing a Vulkan driver (it reads the ICD at import)."""
+    ensure_vulkan()
+    import mani_skill.envs  # noqa: F401  (registers the envs)
+
+    _register_split_envs()
+    return importlib.import_module("mani_skill")
+
+
+def missing_assets(env_id: str) -> list[str]:
+    """Asset ids ManiSkill would try to download (and prompt for on stdin) for ``env_id``."""
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    missing = []
+    for asset_id in REGISTERED_ENVS[env_id].asset_download_ids or []:
+        if asset_id in assets.DATA_GROUPS:
+            sources = assets.expand_data_group_into_individual_data_source_ids(asset_id)
+            if not all(assets.is_data_source_downloaded(s) for s in sources):
+                missing.append(asset_id)
+        elif not assets.is_data_source_downloaded(asset_id):
+            missing.append(asset_id)
+    return missing
+
+
+def check_available(spec: TaskSpec) -> tuple[bool, str]:
+    if importlib.util.find_spec("mani_skill") is None:
+        return False, "mani-skill is not installed (pip install mani-skill==3.0.1)"
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if spec.env_id not in REGISTERED_ENVS:
+        import_maniskill()
+    if spec.env_id not in REGISTERED_ENVS:
+        return False, f"{spec.env_id} is not a ManiSkill3 env"
+    missing = missing_assets(spec.env_id)
+    if missing:
+        commands = "; ".join(f"python -m mani_skill.utils.download_asset {m}" for m in missing)
+        return False, f"assets not downloaded; run: {commands}"
+    return True, ""
+
+
+def make_env(spec: TaskSpec, model_split: str = "target") -> gym.Env:
+    """One CPU-sim env: numpy float32 observations of size ``spec.obs_dim``, ``info["success"]``.
+
+    Terminations of the simulator are ignored: the caller decides when an episode ends.
+    """
+    spec.require_available()  # before gym.make, which would prompt on stdin for assets
+    import_maniskill()
+    from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+    kwargs = dict(spec.env_kwargs)
+    env_id = spec.env_id
+    model_ids = spec.model_ids(model_split) if spec.source_model_ids else ()
+    if model_ids:
+        env_id, kwargs["model_ids"] = SPLIT_ENV_IDS[spec.env_id], model_ids
+    try:
+        env = gym.make(
+            env_id, obs_mode="state", control_mode=spec.control_mode, sim_backend="physx_cpu",
+            render_mode=None, reward_mode="sparse", max_episode_steps=spec.horizon, **kwargs,
+        )
+    except RuntimeError as error:
+        raise (explain_vulkan_failure(error) or error) from error
+    return CPUGymWrapper(env, ignore_terminations=True)
+
+
+def _register_split_envs() -> None:
+    """TurnFaucet restricted to a list of faucet model ids (source vs held-out target objects)."""
+    from mani_skill.envs.tasks.tabletop.turn_faucet import TurnFaucetEnv
+    from mani_skill.utils.registration import REGISTERED_ENVS, register_env
+
+    if "BenchTurnFaucet-v1" in REGISTERED_ENVS:
+        return
+
+    @register_env("BenchTurnFaucet-v1", max_episode_steps=200,
+                  asset_download_ids=["partnet_mobility_faucet"])
+    class TurnFaucetSplitEnv(TurnFaucetEnv):
+        def __init__(self, *args, model_ids=(), **kwargs):
+            self._bench_model_ids = tuple(model_ids)
+            super().__init__(*args, **kwargs)
+
+        def _load_scene(self, options: dict):
+            if self._bench_model_ids:
+                unknown = set(self._bench_model_ids) - set(self.train_info)
+                if unknown:
+                    raise BenchError(f"unknown faucet model ids {sorted(unknown)}")
+                self.all_model_ids = np.array(self._bench_model_ids)
+            super()._load_scene(options)

@@ -1,0 +1,176 @@
+"""Generate ManiSkill demonstrations with ManiSkill's own motion-planning solutions.
+
+Each worker process owns two CPU-sim envs: one in ``pd_joint_pos`` that the motion planner
+drives, and one in the task's control mode with state observations. For each seed the planner
+solves the task; its joint-position actions are then converted closed-loop to the task's
+control mode with ManiSkill's converter (the same one ``replay_trajectory`` uses), recording
+observations, actions and success. Only episodes that succeed after conversion are kept.
+
+Seeds are tried in increasing order and the first ``num`` successful ones are kept, so the
+result depends only on the request, not on how many workers ran it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from tasks.dataset import DemoDataset, Episode
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec
+
+# Generous limit for the generation envs: the planner and the converter take more steps than
+# the task's horizon on hard seeds, and are judged by success, not by length.
+GENERATION_STEP_LIMIT = 2000
+_WORKER: dict = {}
+
+
+def has_solution(env_id: str) -> bool:
+    return env_id in solutions()
+
+
+def solutions() -> dict[str, Callable]:
+    from tasks.maniskill import import_maniskill
+
+    import_maniskill()
+    from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
+
+    return MP_SOLUTIONS
+
+
+class _ActionLog(gym.Wrapper):
+    """Records the actions the planner sends, cleared at each reset."""
+
+    def reset(self, **kwargs):
+        self.actions = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.actions.append(np.asarray(action, dtype=np.float32).reshape(-1))
+        return self.env.step(action)
+
+
+class _StateLog(gym.Wrapper):
+    """Records flat state observations, actions and success of the converted rollout."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.obs, self.actions, self.success = [_flat(obs)], [], []
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.actions.append(_flat(action))
+        self.obs.append(_flat(obs))
+        self.success.append(bool(np.asarray(_numpy(info["success"])).reshape(-1)[0]))
+        return obs, reward, terminated, truncated, info
+
+
+def _numpy(x):
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _flat(x) -> np.ndarray:
+    return _numpy(x).astype(np.float32).reshape(-1)
+
+
+def _init_worker(env_id: str, control_mode: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker; the workers are the parallelism
+    from tasks.maniskill import import_maniskill
+
+    import_maniskill()
+    common = dict(sim_backend="physx_cpu", render_mode=None, max_episode_steps=GENERATION_STEP_LIMIT)
+    _WORKER["env_id"], _WORKER["control_mode"] = env_id, control_mode
+    _WORKER["planner_env"] = _ActionLog(gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", **common))
+    _WORKER["state_env"] = _StateLog(gym.make(env_id, obs_mode="state", control_mode=control_mode, **common))
+    _WORKER["solve"] = solutions()[env_id]
+
+
+def _solve_seed(seed: int) -> tuple[int, Episode | None, str]:
+    """Plan and convert one seed. Returns (seed, episode or None, failure reason)."""
+    from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
+
+    planner_env, state_env = _WORKER["planner_env"], _WORKER["state_env"]
+    reason = "no motion plan"
+    with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):  # planner prints
+        try:
+            result = _WORKER["solve"](planner_env, seed=seed, debug=False, vis=False)
+        except Exception as error:  # the planner raises on unreachable grasps
+            result, reason = -1, f"planner error: {error}"
+    if isinstance(result, int) or result is None:
+        return seed, None, reason
+    if not bool(np.asarray(_numpy(result[-1]["success"])).reshape(-1)[0]):
+        return seed, None, "plan did not succeed"
+    actions = np.stack(planner_env.actions)
+    planner_env.reset(seed=seed)
+    state_env.reset(seed=seed)
+    from_pd_joint_pos(_WORKER["control_mode"], actions, planner_env, state_env)
+    success = np.array(state_env.success, dtype=bool)
+    if not success.any():
+        return seed, None, "conversion to the control mode did not succeed"
+    obs = np.stack(state_env.obs)
+    episode = Episode(observations=obs[:-1], actions=np.stack(state_env.actions),
+                      rewards=success.astype(np.float32), success=success,
+                      final_observation=obs[-1], seed=seed)
+    return seed, episode, ""
+
+
+def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None,
+             progress: bool = True) -> tuple[DemoDataset, dict]:
+    """Generate ``num`` successful demos for ``spec``; seeds start at ``seed``.
+
+    Returns the dataset and a report: attempts, failures (with reasons counted), wall time.
+    """
+    if not has_solution(spec.env_id):
+        raise BenchError(f"ManiSkill has no motion-planning solution for {spec.env_id}; "
+                         f"pass a demonstration file with --from PATH")
+    workers = max(1, min(workers or os.cpu_count() or 1, num))
+    start = time.time()
+    kept: dict[int, Episode] = {}
+    failures: dict[int, str] = {}
+    next_seed = seed
+    bar = _progress_bar(num, spec.id, progress)
+    ctx = mp.get_context("spawn")  # SAPIEN and the planner are not fork-safe
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec.env_id, spec.control_mode)) as pool:
+        while len(kept) < num:
+            # Ask for what is still missing plus a margin for failures, in seed order.
+            need = num - len(kept)
+            batch = list(range(next_seed, next_seed + max(need + need // 4, workers)))
+            next_seed = batch[-1] + 1
+            for s, episode, reason in pool.imap(_solve_seed, batch):
+                if len(kept) >= num:
+                    break
+                if episode is None:
+                    failures[s] = reason
+                else:
+                    kept[s] = episode
+                    bar.update(1)
+                bar.set_postfix(failed=len(failures))
+    bar.close()
+    episodes = [kept[s] for s in sorted(kept)]
+    attempts = len(episodes) + len(failures)
+    reasons: dict[str, int] = {}
+    for r in failures.values():
+        key = r.split(":")[0]
+        reasons[key] = reasons.get(key, 0) + 1
+    report = {"attempts": attempts, "failed": len(failures), "failure_reasons": reasons,
+              "seconds": round(time.time() - start, 2), "workers": workers}
+    meta = {"task": spec.id, "env_id": spec.env_id, "control_mode": spec.control_mode,
+            "source": "maniskill_motion_planning", "first_seed": seed, **report}
+    return DemoDataset(episodes, meta), report
+
+
+def _progress_bar(total: int, label: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"demos {label}", unit="demo",
+                disable=not enabled or not sys.stderr.isatty())
