@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib.util
+import io
 
 import gymnasium as gym
 
@@ -12,7 +14,9 @@ from tasks.registry import TaskSpec
 
 @functools.lru_cache(maxsize=1)
 def _register() -> None:
-    import gymnasium_robotics
+    # Its import prints a notice about the Dense envs' rewards, which bench does not use.
+    with contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
 

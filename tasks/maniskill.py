@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import logging
 
 import gymnasium as gym
 import numpy as np
 
 from tasks.errors import BenchError
 from tasks.registry import TaskSpec
-from tasks.vulkan import ensure_vulkan, explain_vulkan_failure
+from tasks.vulkan import ensure_vulkan, explain_vulkan_failure, has_nvidia_gpu
 
 SPLIT_ENV_IDS = {"TurnFaucet-v1": "BenchTurnFaucet-v1"}
 
@@ -20,6 +21,10 @@ def import_maniskill():
     """Import ManiSkill3 after choosing a Vulkan driver (it reads the ICD at import)."""
     ensure_vulkan()
     import mani_skill.envs  # noqa: F401  (registers the envs)
+
+    if not has_nvidia_gpu():  # the CPU render device is the expected choice here, not a problem
+        logging.getLogger("mani_skill").addFilter(
+            lambda record: "CUDA device was not found" not in record.getMessage())
 
     _register_split_envs()
     return importlib.import_module("mani_skill")

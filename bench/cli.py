@@ -1,0 +1,145 @@
+"""The ``bench`` command line. Only this module reads argv.
+
+User errors (``BenchError``, bad arguments) print one line on stderr and exit with status 2;
+with ``--json`` a command prints exactly one JSON object on stdout and its logs on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+from collections.abc import Callable
+
+from tasks.errors import BenchError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of usage + message
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _emit_json(obj: dict) -> None:
+    sys.__stdout__.write(json.dumps(obj) + "\n")
+    sys.__stdout__.flush()
+
+
+def cmd_list(args) -> int:
+    from tasks.registry import list_tasks
+
+    rows = []
+    for spec in list_tasks():
+        ok, reason = spec.availability()
+        rows.append({"id": spec.id, "suite": spec.suite, "env_id": spec.env_id,
+                     "control_mode": spec.control_mode, "obs_dim": spec.obs_dim,
+                     "act_dim": spec.act_dim, "horizon": spec.horizon, "available": ok,
+                     "reason": reason, "demo_source": spec.demo_source,
+                     "paper_base_success": spec.paper_base_success,
+                     "decorator_hparams": {k: vars(v) for k, v in spec.decorator_hparams.items()},
+                     "notes": spec.notes})
+    if args.json:
+        _emit_json({"tasks": rows})
+        return 0
+    header = ["id", "suite", "obs", "act", "horizon", "available", "reason"]
+    table = [[r["id"], r["suite"], str(r["obs_dim"]), str(r["act_dim"]), str(r["horizon"]),
+              "yes" if r["available"] else "no", r["reason"]] for r in rows]
+    widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(header)]
+    for row in [header, *table]:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
+    return 0
+
+
+def cmd_demos(args) -> int:
+    from tasks.demos import obtain
+
+    result = obtain(args.task, num=args.num, from_path=args.from_path, minari_id=args.minari,
+                    out=args.out, workers=args.workers, seed=args.seed, force=args.force)
+    summary = {"task": args.task, **result.summary()}
+    if args.json:
+        _emit_json(summary)
+        return 0
+    rate = summary["success_rate"]
+    rate_text = "unknown (not recorded)" if rate is None else f"{rate:.0%}"
+    print(f"{summary['episodes']} episodes ({summary['steps']} steps), success {rate_text}")
+    if "attempts" in summary:
+        print(f"generated from {summary['attempts']} attempts, {summary['failed']} failed, "
+              f"in {summary['seconds']:.1f} s")
+    print(f"dataset: {summary['path']}" + (" (cached)" if result.cached else ""))
+    return 0
+
+
+def cmd_quickstart(args) -> int:
+    """The README's default job: what exists of the pipeline, small and fast."""
+    from tasks.demos import obtain
+    from tasks.envs import make_vec_env
+
+    print("== tasks ==")
+    cmd_list(argparse.Namespace(json=False))
+    print(f"\n== {args.num} motion-planning demos for maniskill/StackCube ==")
+    result = obtain("maniskill/StackCube", num=args.num, workers=args.workers)
+    print(f"{result.dataset.num_episodes} demos, success {result.dataset.success_rate:.0%}: {result.path}")
+    print("\n== replaying the first demo open-loop in a fresh env ==")
+    episode = result.dataset.episodes[0]
+    with make_vec_env("maniskill/StackCube", num_envs=1, seed=0) as env:
+        env.reset_envs([0], [episode.seed])
+        success = False
+        for action in episode.actions:
+            step = env.step(action[None])
+            success |= bool(step.success[0])
+            if step.done[0]:
+                break
+    print(f"replay of seed {episode.seed}: {'success' if success else 'FAILED'}")
+    return 0 if success else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+
+    p = sub.add_parser("list", help="list registered things (tasks)")
+    p.add_argument("what", choices=["tasks"])
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("demos", help="generate or load demonstrations for a task")
+    p.add_argument("task", help="task id, e.g. maniskill/StackCube (see `bench list tasks`)")
+    p.add_argument("--num", type=int, default=None, help="demos to generate (ManiSkill)")
+    p.add_argument("--out", default=None, help="folder for the dataset instead of $BENCH_DATA")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="first seed tried (default 0)")
+    p.add_argument("--from", dest="from_path", default=None, help="load a local .npz/.h5/.hdf5 file")
+    p.add_argument("--minari", default=None, help="load a Minari dataset id, e.g. D4RL/door/human-v2")
+    p.add_argument("--force", action="store_true", help="regenerate even if cached")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_demos)
+
+    p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")
+    p.add_argument("--num", type=int, default=10, help="StackCube demos to generate (default 10)")
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=cmd_quickstart)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    func: Callable = args.func
+    quiet_stdout = getattr(args, "json", False)
+    try:
+        # With --json, anything a library prints goes to stderr so stdout stays one JSON object.
+        with contextlib.redirect_stdout(sys.stderr) if quiet_stdout else contextlib.nullcontext():
+            return func(args)
+    except BenchError as error:
+        print(f"bench: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""The command line: JSON outputs, one-line errors with exit code 2, no prompts."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from bench.cli import main
+from tests.conftest import write_flat_npz
+
+
+def run_cli(*args, stdin=subprocess.DEVNULL):
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], capture_output=True, text=True,
+                          stdin=stdin, timeout=300)
+
+
+def test_list_tasks_json():
+    out = run_cli("list", "tasks", "--json")
+    assert out.returncode == 0, out.stderr
+    rows = {r["id"]: r for r in json.loads(out.stdout)["tasks"]}
+    paper = ["maniskill/StackCube", "maniskill/PegInsertionSide", "maniskill/TurnFaucet",
+             "maniskill/PushChair", "adroit/Door", "adroit/Pen", "adroit/Hammer", "adroit/Relocate"]
+    assert set(paper) <= set(rows)
+    for task_id in ["maniskill/StackCube", "maniskill/PegInsertionSide", "adroit/Door", "adroit/Pen",
+                    "adroit/Hammer", "adroit/Relocate"]:
+        assert rows[task_id]["available"], rows[task_id]["reason"]
+    assert not rows["maniskill/PushChair"]["available"] and rows["maniskill/PushChair"]["reason"]
+    assert rows["adroit/Door"]["horizon"] == 300 and rows["maniskill/StackCube"]["act_dim"] == 4
+
+
+def test_list_tasks_table(capsys):
+    assert main(["list", "tasks"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:3] == ["id", "suite", "obs"]
+    assert any(line.startswith("maniskill/PushChair") and " no " in line for line in lines)
+
+
+def test_unknown_task_is_one_line_exit_2():
+    out = run_cli("demos", "maniskill/Stackcube", "--num", "1")
+    assert out.returncode == 2
+    assert out.stderr.count("\n") == 1 and "maniskill/StackCube" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_bad_arguments_are_one_line_exit_2():
+    out = run_cli("demos", "adroit/Door", "--num", "many")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "invalid int" in out.stderr
+    out = run_cli("list", "methodz")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1
+
+
+def test_missing_assets_do_not_prompt():
+    from tasks.registry import get_task
+
+    if get_task("maniskill/TurnFaucet").availability()[0]:
+        pytest.skip("faucet assets are installed here")
+    out = run_cli("demos", "maniskill/TurnFaucet", "--num", "1")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+
+
+def test_demos_from_file_json(tmp_path):
+    write_flat_npz(tmp_path / "door.npz", 39, 28, [6, 4])
+    out = run_cli("demos", "adroit/Door", "--from", str(tmp_path / "door.npz"), "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert (summary["episodes"], summary["steps"], summary["path"]) == (2, 10, str(tmp_path / "door.npz"))
+    assert summary["success_rate"] is None
+
+
+def test_demos_mismatched_file_exit_2(tmp_path):
+    write_flat_npz(tmp_path / "door.npz", 39, 28, [6])
+    out = run_cli("demos", "adroit/Pen", "--from", str(tmp_path / "door.npz"))
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "does not match" in out.stderr
+
+
+def test_generated_demos_json(stackcube_demos, capsys):
+    assert main(["demos", "maniskill/StackCube", "--num", "3", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["cached"] and summary["episodes"] == 3 and summary["success_rate"] == 1.0
+    assert summary["path"] == str(stackcube_demos.path)

@@ -1,0 +1,40 @@
+import os
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _isolated_data_dir(tmp_path_factory):
+    """Generated data goes to a temp dir, never to the user's cache."""
+    path = tmp_path_factory.mktemp("bench_data")
+    old = os.environ.get("BENCH_DATA")
+    os.environ["BENCH_DATA"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("BENCH_DATA", None)
+    else:
+        os.environ["BENCH_DATA"] = old
+
+
+def write_flat_npz(path, obs_dim, act_dim, lengths, seed=0, **extra):
+    """A demo file in the D4RL/DAPG export layout the shared Adroit files use."""
+    rng = np.random.default_rng(seed)
+    n = int(sum(lengths))
+    arrays = dict(
+        observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+        actions=rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
+        rewards=rng.normal(size=n).astype(np.float32),
+        episode_lengths=np.asarray(lengths, dtype=np.int64),
+        **extra,
+    )
+    np.savez(path, **arrays)
+    return arrays
+
+
+@pytest.fixture(scope="session")
+def stackcube_demos():
+    """Three real motion-planning demos of StackCube, generated once per test session."""
+    from tasks.demos import obtain
+
+    return obtain("maniskill/StackCube", num=3, workers=2, progress=False)

@@ -1,0 +1,64 @@
+"""Generated ManiSkill demos: success only, seeded, cached, and replayable open-loop."""
+
+import time
+
+import numpy as np
+import pytest
+
+from tasks.demos import obtain
+from tasks.envs import make_vec_env
+from tasks.errors import BenchError
+
+
+def test_generated_demos_are_successful_and_well_formed(stackcube_demos):
+    data = stackcube_demos.dataset
+    assert data.num_episodes == 3 and data.success_rate == 1.0
+    assert (data.obs_dim, data.act_dim) == (48, 4)
+    seeds = [e.seed for e in data.episodes]
+    assert seeds == sorted(seeds) and len(set(seeds)) == 3
+    for e in data.episodes:
+        assert e.observations.shape == (len(e), 48) and e.final_observation.shape == (48,)
+        assert np.abs(e.actions).max() <= 1.0
+    assert stackcube_demos.report["attempts"] >= 3
+    assert stackcube_demos.path.exists()
+
+
+@pytest.mark.parametrize("terminate_on_success", [True, False])
+def test_demos_replay_open_loop_to_success(stackcube_demos, terminate_on_success):
+    """Control mode, seeding and data layout agree: replaying actions from the seed succeeds."""
+    for episode in stackcube_demos.dataset.episodes:
+        with make_vec_env("maniskill/StackCube", 1, seed=0, terminate_on_success=terminate_on_success) as env:
+            obs = env.reset_envs([0], [episode.seed])
+            np.testing.assert_allclose(obs[0].numpy(), episode.observations[0], atol=1e-5)
+            results, success = [], []
+            for action in episode.actions:
+                step = env.step(action[None])
+                results += step.episodes
+                success.append(bool(step.success[0]))
+                if step.done[0]:
+                    break
+            if terminate_on_success:
+                (result,) = results
+                assert result.success_once and result.success_at_end and not result.truncated
+                assert result.length <= len(episode)
+            else:
+                assert not results, "without termination the episode runs on past success"
+                assert success == episode.success.tolist(), "replay reproduces the recorded success"
+
+
+def test_second_request_is_instant_and_subsets_reuse_the_cache(stackcube_demos):
+    start = time.time()
+    again = obtain("maniskill/StackCube", num=3, workers=2, progress=False)
+    assert again.cached and time.time() - start < 2.0
+    assert again.path == stackcube_demos.path
+    smaller = obtain("maniskill/StackCube", num=2, progress=False)
+    assert smaller.cached and smaller.dataset.num_episodes == 2
+    assert [e.seed for e in smaller.dataset.episodes] == [e.seed for e in again.dataset.episodes[:2]]
+    np.testing.assert_array_equal(smaller.dataset.episodes[1].actions, again.dataset.episodes[1].actions)
+
+
+def test_tasks_without_a_generator_fail_cleanly():
+    with pytest.raises(BenchError):
+        obtain("maniskill/PushChair", num=1)
+    with pytest.raises(BenchError, match="positive"):
+        obtain("maniskill/StackCube", num=0)
