@@ -20,9 +20,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+_json_out = sys.stdout  # the real stdout while a --json command runs with stdout redirected
+
+
 def _emit_json(obj: dict) -> None:
-    sys.__stdout__.write(json.dumps(obj) + "\n")
-    sys.__stdout__.flush()
+    _json_out.write(json.dumps(obj) + "\n")
+    _json_out.flush()
 
 
 def cmd_list(args) -> int:
@@ -93,6 +96,35 @@ def cmd_quickstart(args) -> int:
     return 0 if success else 1
 
 
+def cmd_train_base(args) -> int:
+    from methods.base.train import resolve_config, train_base
+    from tasks.demos import data_dir, obtain
+    from tasks.registry import get_task
+
+    spec = get_task(args.task)
+    config = resolve_config(args.arch, spec, args.profile, args.set, args.seed)  # validate first
+    generated = args.demos is None and args.minari is None and spec.demo_source == "motion_planning"
+    num = args.num_demos or (spec.paper_num_demos if args.profile == "paper" else QUICK_NUM_DEMOS)
+    demos = obtain(spec, num=num if generated else None, from_path=args.demos, minari_id=args.minari)
+    if not generated and args.num_demos:
+        config.num_demos = args.num_demos
+    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=args.force)
+    summary = {"task": spec.id, "arch": args.arch, "profile": args.profile, "demos": str(demos.path),
+               **result.summary()}
+    if args.json:
+        _emit_json(summary)
+        return 0
+    print(f"{spec.id} {args.arch}: best selection success {result.best_eval_success:.0%} at step "
+          f"{result.best_step}; final success {result.final_success:.0%} over {result.final_episodes} "
+          f"fresh episodes; {result.steps} steps in {result.wall_time:.0f} s"
+          + (" (cached)" if result.cached else ""))
+    print(f"checkpoint: {result.checkpoint}")
+    return 0
+
+
+QUICK_NUM_DEMOS = 100
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
@@ -114,6 +146,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_demos)
 
+    p = sub.add_parser("train-base", help="train a base policy offline on a task's demonstrations")
+    p.add_argument("task", help="task id, e.g. adroit/Door")
+    p.add_argument("--arch", required=True, choices=["bet", "diffusion", "mlp", "rnn", "cnn"])
+    p.add_argument("--profile", default="quick", choices=["quick", "paper"],
+                   help="quick: minutes on a laptop CPU; paper: the paper's steps and batch sizes")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. optim.steps=500 or model.context=20")
+    p.add_argument("--demos", default=None, help="a local demonstration file (.npz/.h5/.hdf5)")
+    p.add_argument("--minari", default=None, help="a Minari dataset id")
+    p.add_argument("--num-demos", type=int, default=None,
+                   help=f"demos to use (generated ManiSkill default: {QUICK_NUM_DEMOS} quick, 1000 paper)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_train_base)
+
     p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")
     p.add_argument("--num", type=int, default=10, help="StackCube demos to generate (default 10)")
     p.add_argument("--workers", type=int, default=None)
@@ -129,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     func: Callable = args.func
     quiet_stdout = getattr(args, "json", False)
+    global _json_out
+    _json_out = sys.stdout
     try:
         # With --json, anything a library prints goes to stderr so stdout stays one JSON object.
         with contextlib.redirect_stdout(sys.stderr) if quiet_stdout else contextlib.nullcontext():

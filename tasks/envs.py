@@ -125,6 +125,7 @@ class VecTaskEnv:
         self.obs_dim = spec.obs_dim
         self.act_dim = spec.act_dim
         self.horizon = spec.horizon
+        self.autoreset = True  # off for evaluation, which resets envs with its own seeds
         self.episode_counts = [0] * self.num_envs
         self.current_seeds = [0] * self.num_envs
         self._obs = np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
@@ -153,7 +154,8 @@ class VecTaskEnv:
             self._reset_one(i, int(s))
         return torch.from_numpy(self._obs.copy())
 
-    def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
+    def step(self, actions: torch.Tensor | np.ndarray, active: np.ndarray | None = None) -> StepResult:
+        """Step every env (or only those with ``active[i]``; the others keep their state)."""
         actions = np.asarray(actions.detach().cpu() if torch.is_tensor(actions) else actions,
                              dtype=np.float32)
         if actions.shape != (self.num_envs, self.act_dim):
@@ -164,13 +166,17 @@ class VecTaskEnv:
         terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
         final_obs = np.empty_like(self._obs)
         episodes = []
+        final_obs[:] = self._obs
         for i, env in enumerate(self.envs):
+            if active is not None and not active[i]:
+                continue
             obs, reward[i], terminated[i], truncated[i], info = env.step(actions[i])
             success[i] = info["success"]
             final_obs[i] = obs
             if terminated[i] or truncated[i]:
                 episodes.append(EpisodeResult(env_index=i, seed=self.current_seeds[i], **info["episode"]))
-                obs = self._reset_one(i)
+                if self.autoreset:
+                    obs = self._reset_one(i)
             self._obs[i] = obs
         return StepResult(
             obs=torch.from_numpy(self._obs.copy()), reward=torch.from_numpy(reward),

@@ -1,0 +1,1 @@
+"""Offline-trained base policies and the frozen interface the online methods use."""

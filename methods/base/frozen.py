@@ -1,0 +1,177 @@
+"""The frozen base policy: the only face of a base model that online methods see.
+
+``FrozenPolicy`` is batched over N envs and stateful per env: it keeps each env's observation
+history (padded at episode start by repeating the first observation, as training windows are)
+and, for chunked policies, a queue of the remaining actions of the current chunk. Online
+methods call ``act`` once per env step, ``reset(mask)`` for envs that started a new episode, and
+``peek(next_obs)`` for the base action at a next observation without changing any state.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from methods.base.models import BaseModel, get_arch
+from tasks.dataset import NormStats
+from tasks.errors import BenchError
+
+CHECKPOINT_FORMAT = 1
+
+
+class Normalizer:
+    """Observations to z-scores; actions to [-1, 1] by the dataset's per-dimension range."""
+
+    def __init__(self, stats: NormStats):
+        self.stats = stats
+        self.obs_mean = torch.as_tensor(stats.obs_mean)
+        self.obs_std = torch.as_tensor(stats.obs_std).clamp_min(1e-6)
+        lo, hi = torch.as_tensor(stats.act_min), torch.as_tensor(stats.act_max)
+        self.act_center = (hi + lo) / 2
+        self.act_half_range = ((hi - lo) / 2).clamp_min(1e-6)
+
+    def obs(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.obs_mean) / self.obs_std
+
+    def action(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.act_center) / self.act_half_range
+
+    def unaction(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.act_half_range + self.act_center
+
+
+class FrozenPolicy:
+    """A trained base model, frozen, acting in N envs at once.
+
+    Args:
+        model: the network (put in eval mode, gradients off).
+        stats: the normalisation statistics it was trained with.
+        num_envs: how many envs it acts in.
+        seed: seeds the sampling of stochastic models (Diffusion Policy's noise).
+        task_id: the task it was trained on (checked by online methods).
+    """
+
+    def __init__(self, model: BaseModel, stats: NormStats, num_envs: int, seed: int = 0,
+                 task_id: str | None = None):
+        self.model = model.eval().requires_grad_(False)
+        self.norm = Normalizer(stats)
+        self.num_envs, self.task_id = num_envs, task_id
+        self.obs_dim, self.act_dim = model.obs_dim, model.act_dim
+        self.history_len = model.obs_horizon
+        self.chunk_len = model.act_horizon
+        self.stochastic = model.stochastic
+        self.generator = torch.Generator().manual_seed(seed)
+        self.peek_generator = torch.Generator().manual_seed(seed + 1)
+        self._history = torch.zeros(num_envs, self.history_len, self.obs_dim)
+        self._fresh = torch.ones(num_envs, dtype=torch.bool)  # no observation seen this episode
+        self._queue = torch.zeros(num_envs, self.chunk_len, self.act_dim)
+        self._queue_pos = torch.full((num_envs,), self.chunk_len)  # chunk_len means empty
+
+    def reset(self, env_mask: torch.Tensor | None = None) -> None:
+        """Forget history and queued actions of the envs in ``env_mask`` (all if None)."""
+        mask = torch.ones(self.num_envs, dtype=torch.bool) if env_mask is None else env_mask.bool()
+        self._fresh |= mask
+        self._queue_pos[mask] = self.chunk_len
+
+    def _check(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.shape != (self.num_envs, self.obs_dim):
+            raise BenchError(f"base policy expects observations of shape ({self.num_envs}, {self.obs_dim}), "
+                             f"got {tuple(obs.shape)}")
+        return obs.float()
+
+    def _pushed(self, obs: torch.Tensor) -> torch.Tensor:
+        """The histories after appending ``obs`` (fresh envs are padded with it)."""
+        x = self.norm.obs(obs)
+        history = torch.cat([self._history[:, 1:], x[:, None]], dim=1)
+        history[self._fresh] = x[self._fresh, None].expand(-1, self.history_len, -1)
+        return history
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """The base action for each env at ``obs`` (N, obs_dim); advances history and chunks."""
+        self._history = self._pushed(self._check(obs))
+        self._fresh[:] = False
+        need = self._queue_pos >= self.chunk_len
+        if need.any():
+            self._queue[need] = self.model.predict(self._history[need], self.generator)
+            self._queue_pos[need] = 0
+        action = self._queue[torch.arange(self.num_envs), self._queue_pos]
+        self._queue_pos += 1
+        return self.norm.unaction(action)
+
+    @torch.no_grad()
+    def peek(self, next_obs: torch.Tensor, continuing: torch.Tensor | None = None) -> torch.Tensor:
+        """The action ``act(next_obs)`` would return, without changing any state.
+
+        Args:
+            next_obs: (N, obs_dim) observations after the current step.
+            continuing: envs whose episode goes on (default all); for the others the base
+                action is computed as at the start of a new episode from ``next_obs``.
+        """
+        next_obs = self._check(next_obs)
+        continuing = torch.ones(self.num_envs, dtype=torch.bool) if continuing is None else continuing.bool()
+        saved_fresh = self._fresh.clone()
+        self._fresh |= ~continuing
+        history = self._pushed(next_obs)
+        self._fresh = saved_fresh
+        queued = continuing & (self._queue_pos < self.chunk_len)
+        action = torch.empty(self.num_envs, self.act_dim)
+        if queued.any():
+            action[queued] = self._queue[queued, self._queue_pos[queued]]
+        if (~queued).any():
+            action[~queued] = self.model.predict(history[~queued], self.peek_generator)[:, 0]
+        return self.norm.unaction(action)
+
+
+# ---- checkpoints -------------------------------------------------------------------------------
+
+def save_checkpoint(path: str | os.PathLike, model: BaseModel, stats: NormStats, task_id: str,
+                    extra: dict | None = None) -> Path:
+    """Write model weights, config and normalisation stats atomically (a torch zip, plain types)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
+    payload = {"format": CHECKPOINT_FORMAT, "arch": model.arch_name, "task": task_id,
+               "obs_dim": model.obs_dim, "act_dim": model.act_dim, "config": config,
+               "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {}}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[BaseModel, NormStats, dict]:
+    """Read a checkpoint (``weights_only=True``); reject another task's or a malformed one."""
+    path = Path(path)
+    if not path.is_file():
+        raise BenchError(f"base-policy checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        arch_cls, config_cls = get_arch(payload["arch"])
+        config = config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
+    except BenchError:
+        raise
+    except Exception as error:
+        raise BenchError(f"cannot read base-policy checkpoint {path}: {type(error).__name__}: {error}") from None
+    if task_id is not None and payload["task"] != task_id:
+        raise BenchError(f"checkpoint {path.name} was trained on {payload['task']}, not {task_id}")
+    model = arch_cls(payload["obs_dim"], payload["act_dim"], config)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise BenchError(f"checkpoint {path.name} does not fit its architecture: {first}") from None
+    return model, NormStats.from_dict(payload["stats"]), payload
+
+
+def load_frozen_policy(path: str | os.PathLike, num_envs: int, task_id: str | None = None,
+                       seed: int = 0, expect_dims: tuple[int, int] | None = None) -> FrozenPolicy:
+    """Load a checkpoint as a ``FrozenPolicy``; ``expect_dims`` = (obs_dim, act_dim) of the env."""
+    model, stats, payload = load_model(path, task_id)
+    if expect_dims is not None and (model.obs_dim, model.act_dim) != tuple(expect_dims):
+        raise BenchError(f"checkpoint {Path(path).name} has obs/action dims {(model.obs_dim, model.act_dim)}, "
+                         f"the env has {tuple(expect_dims)}")
+    return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=payload["task"])

@@ -1,0 +1,328 @@
+"""Offline training of base policies, with periodic real-env evaluation and checkpoint selection.
+
+``train_base`` trains one architecture on one task's demonstrations, evaluates it every
+``eval_every`` steps on ``eval_episodes`` fixed-seed episodes, keeps every evaluated checkpoint
+with its success (to pick a deliberately weak one later) and the best as ``best.pt``, then
+re-evaluates the best on ``final_eval_episodes`` fresh seeds so the reported success is not
+the maximum of noisy selections. The same request (task, data, arch, config, seed) returns the
+stored run instead of training again.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from methods.base.frozen import FrozenPolicy, Normalizer, save_checkpoint
+from methods.base.models import BaseModel, WindowSpec, get_arch
+from methods.config import apply_overrides, to_dict
+from methods.evaluation import evaluate
+from tasks.dataset import DemoDataset
+from tasks.envs import make_vec_env
+from tasks.errors import BenchError, unknown_choice
+from tasks.registry import TaskSpec
+
+PROFILES = ("quick", "paper")
+
+
+@dataclass
+class OptimConfig:
+    """Args:
+    steps: gradient steps.
+    batch_size: windows per step.
+    lr: AdamW learning rate.
+    weight_decay: AdamW weight decay.
+    beta1: AdamW first-moment decay (Diffusion Policy uses 0.95).
+    warmup: linear warm-up steps, then cosine decay (0 = constant learning rate).
+    ema_decay: EMA of the weights used for evaluation (0 = none; Diffusion Policy uses it).
+    grad_clip: gradient-norm clip.
+    """
+
+    steps: int = 1000
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    beta1: float = 0.9
+    warmup: int = 0
+    ema_decay: float = 0.0
+    grad_clip: float = 10.0
+
+
+@dataclass
+class EvalConfig:
+    """Args:
+    every: evaluate every this many gradient steps (and at the end).
+    episodes: episodes per selection evaluation (fixed seeds).
+    final_episodes: episodes of the final evaluation of the best checkpoint (fresh seeds).
+    envs: parallel evaluation envs.
+    model_split: objects the evaluation uses (the demos' "source" objects: no leak to targets).
+    """
+
+    every: int = 500
+    episodes: int = 20
+    final_episodes: int = 100
+    envs: int = 10
+    model_split: str = "source"
+
+
+@dataclass
+class BaseTrainConfig:
+    arch: str
+    model: object
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    seed: int = 0
+    num_demos: int | None = None
+
+
+def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
+    """The paper's settings (appendix ``tab:bet_train``, ``tab:diffusion_train``) or a CPU-sized profile."""
+    if profile not in PROFILES:
+        raise unknown_choice("profile", profile, PROFILES)
+    _, model_cls = get_arch(arch)
+    model = model_cls()
+    if profile == "paper":
+        if arch == "bet":
+            optim = OptimConfig(steps=200_000 if suite == "maniskill" else 5_000, batch_size=2048,
+                                lr=1e-4, weight_decay=2e-4)
+        elif arch == "diffusion":
+            optim = OptimConfig(steps=200_000, batch_size=1024, lr=1e-4, weight_decay=1e-6, beta1=0.95,
+                                warmup=500, ema_decay=0.999)
+        else:
+            optim = OptimConfig(steps=200_000 if suite == "maniskill" else 5_000, batch_size=1024, lr=1e-4)
+        evals = EvalConfig(every=5_000 if arch != "diffusion" else 10_000, episodes=100, final_episodes=100)
+        if suite == "adroit" and arch != "diffusion":
+            evals = replace(evals, every=500)
+        return BaseTrainConfig(arch, model, optim, evals)
+    # quick: minutes on a 2-core CPU
+    if arch == "diffusion":
+        optim = OptimConfig(steps=4000, batch_size=128, lr=1e-3, weight_decay=1e-6, beta1=0.95,
+                            warmup=200, ema_decay=0.99)
+    elif arch == "bet":
+        optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=2e-4, warmup=100)
+    else:
+        optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=1e-4)
+    return BaseTrainConfig(arch, model, optim, EvalConfig(every=1000, episodes=20, final_episodes=100))
+
+
+def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str], seed: int) -> BaseTrainConfig:
+    config = replace(default_config(arch, spec.suite, profile), seed=seed)
+    config = apply_overrides(config, overrides)
+    if config.optim.steps < 1 or config.optim.batch_size < 1 or config.optim.lr <= 0:
+        raise BenchError("optim.steps and optim.batch_size must be >= 1 and optim.lr > 0")
+    if config.eval.every < 1 or config.eval.episodes < 1 or config.eval.envs < 1:
+        raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
+    if config.eval.model_split not in ("source", "target", "all"):
+        raise unknown_choice("eval.model_split", config.eval.model_split, ["source", "target", "all"])
+    return config
+
+
+class WindowSampler:
+    """All training windows of a dataset as index tables into flat, normalised tensors."""
+
+    def __init__(self, dataset: DemoDataset, window: WindowSpec, norm: Normalizer):
+        self.obs = norm.obs(torch.from_numpy(np.concatenate([e.observations for e in dataset.episodes])))
+        self.actions = norm.action(torch.from_numpy(np.concatenate([e.actions for e in dataset.episodes])))
+        obs_rows, act_rows, start = [], [], 0
+        for e in dataset.episodes:
+            t = np.arange(len(e))[:, None]
+            o = np.clip(t + np.arange(-window.obs_horizon + 1, 1)[None], 0, len(e) - 1)
+            a = np.clip(t + window.act_start + np.arange(window.act_len)[None], 0, len(e) - 1)
+            obs_rows.append(o + start)
+            act_rows.append(a + start)
+            start += len(e)
+        self.obs_index = torch.from_numpy(np.concatenate(obs_rows))
+        self.act_index = torch.from_numpy(np.concatenate(act_rows))
+
+    def __len__(self) -> int:
+        return len(self.obs_index)
+
+    def batch(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.obs[self.obs_index[idx]], self.actions[self.act_index[idx]]
+
+
+def dataset_fingerprint(dataset: DemoDataset) -> str:
+    h = hashlib.sha256()
+    for e in dataset.episodes:
+        h.update(np.ascontiguousarray(e.observations).tobytes())
+        h.update(np.ascontiguousarray(e.actions).tobytes())
+    return h.hexdigest()[:16]
+
+
+def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
+    payload = json.dumps({"task": spec.id, "data": fingerprint, "config": to_dict(config)}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+@dataclass
+class BaseTrainResult:
+    checkpoint: Path
+    run_dir: Path
+    best_eval_success: float
+    best_step: int
+    final_success: float
+    final_episodes: int
+    steps: int
+    wall_time: float
+    cached: bool
+    evals: list[dict]
+
+    def summary(self) -> dict:
+        return {"checkpoint": str(self.checkpoint), "run_dir": str(self.run_dir),
+                "best_eval_success": self.best_eval_success, "best_step": self.best_step,
+                "final_success": self.final_success, "eval_episodes": self.final_episodes,
+                "steps": self.steps, "wall_time": round(self.wall_time, 1), "cached": self.cached}
+
+
+def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, root: Path,
+               force: bool = False, progress: bool = True) -> BaseTrainResult:
+    """Train (or fetch from ``root``) a base policy; see the module docstring."""
+    if config.num_demos is not None:
+        if config.num_demos > dataset.num_episodes:
+            raise BenchError(f"num_demos={config.num_demos} but the dataset has {dataset.num_episodes} episodes")
+        dataset = DemoDataset(dataset.episodes[:config.num_demos], dataset.meta)
+    dataset.validate_for(spec, "demonstrations")
+    run_dir = root / spec.suite / spec.name / config.arch / run_key(spec, config, dataset_fingerprint(dataset))
+    if (run_dir / "result.json").exists() and not force:
+        return _result_from(run_dir, cached=True)
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a partial or forced run starts over
+    tmp_dir = run_dir.with_name(run_dir.name + ".partial")
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+    tmp_dir.mkdir(parents=True)
+    (tmp_dir / "config.json").write_text(json.dumps(
+        {"task": spec.id, "config": to_dict(config), "dataset": {**dataset.summary(), **_jsonable(dataset.meta)}},
+        indent=2))
+    result = _train(spec, dataset, config, tmp_dir, progress)
+    (tmp_dir / "result.json").write_text(json.dumps(result, indent=2))
+    os.replace(tmp_dir, run_dir)
+    return _result_from(run_dir, cached=False)
+
+
+def _jsonable(meta: dict) -> dict:
+    return json.loads(json.dumps(meta, default=str))
+
+
+def _result_from(run_dir: Path, cached: bool) -> BaseTrainResult:
+    r = json.loads((run_dir / "result.json").read_text())
+    return BaseTrainResult(checkpoint=run_dir / "best.pt", run_dir=run_dir, cached=cached,
+                           best_eval_success=r["best_eval_success"], best_step=r["best_step"],
+                           final_success=r["final_success"], final_episodes=r["final_episodes"],
+                           steps=r["steps"], wall_time=r["wall_time"], evals=r["evals"])
+
+
+def _lr_lambda(optim: OptimConfig):
+    def f(step: int) -> float:
+        if optim.warmup <= 0:
+            return 1.0
+        if step < optim.warmup:
+            return (step + 1) / optim.warmup
+        progress = (step - optim.warmup) / max(1, optim.steps - optim.warmup)
+        return 0.5 * (1 + np.cos(np.pi * min(progress, 1.0)))
+    return f
+
+
+def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_dir: Path, progress: bool) -> dict:
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    arch_cls, _ = get_arch(config.arch)
+    model: BaseModel = arch_cls(spec.obs_dim, spec.act_dim, config.model)
+    norm = Normalizer(dataset.stats)
+    sampler = WindowSampler(dataset, model.window, norm)
+    model.prepare(sampler.actions, generator)
+    o = config.optim
+    opt = torch.optim.AdamW(model.parameters(), lr=o.lr, betas=(o.beta1, 0.999), weight_decay=o.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(o))
+    ema = copy.deepcopy(model).requires_grad_(False) if o.ema_decay > 0 else None
+    eval_env = make_vec_env(spec, config.eval.envs, seed=config.seed, model_split=config.eval.model_split)
+    evals, log_rows, best = [], [], (-1.0, 0)
+    start, losses = time.time(), []
+    bar = _bar(o.steps, f"{config.arch} {spec.id}", progress)
+    try:
+        for step in range(1, o.steps + 1):
+            model.train()
+            obs, actions = sampler.batch(torch.randint(len(sampler), (o.batch_size,), generator=generator))
+            loss = model.loss(obs, actions)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
+            opt.step()
+            schedule.step()
+            if ema is not None:  # warm-up so early evaluations are not dominated by the init
+                _ema_update(ema, model, min(o.ema_decay, (1 + step) / (10 + step)))
+            losses.append(loss.detach())
+            if step % 100 == 0 or step == o.steps:
+                mean_loss = float(torch.stack(losses).mean())
+                if not np.isfinite(mean_loss):
+                    raise BenchError(f"training diverged at step {step}: loss {mean_loss}")
+                log_rows.append({"step": step, "loss": mean_loss, "lr": schedule.get_last_lr()[0],
+                                 "wall_time": round(time.time() - start, 2)})
+                losses = []
+                bar.set_postfix(loss=f"{mean_loss:.4f}", best=f"{max(best[0], 0):.2f}")
+            if step % config.eval.every == 0 or step == o.steps:
+                policy_model = ema if ema is not None else model
+                metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed)
+                ckpt = save_checkpoint(run_dir / "checkpoints" / f"step{step}.pt", policy_model,
+                                       dataset.stats, spec.id, extra={"step": step, **metrics})
+                evals.append({"step": step, "wall_time": round(time.time() - start, 2),
+                              "checkpoint": ckpt.name, **metrics})
+                if metrics["success_once"] > best[0]:  # strict: the first maximum is kept
+                    best = (metrics["success_once"], step)
+                    shutil.copyfile(ckpt, run_dir / "best.pt")
+                _write_logs(run_dir, log_rows, evals)
+            bar.update(1)
+        bar.close()
+        train_time = time.time() - start
+        from methods.base.frozen import load_model
+
+        best_model, stats, _ = load_model(run_dir / "best.pt", spec.id)
+        final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1)
+    finally:
+        eval_env.close()
+    return {"best_eval_success": best[0], "best_step": best[1], "final_success": final["success_once"],
+            "final_success_at_end": final["success_at_end"], "final_episodes": config.eval.final_episodes,
+            "final_mean_length": final["length"], "steps": o.steps, "train_time": round(train_time, 1),
+            "wall_time": round(time.time() - start, 1), "evals": evals,
+            "parameters": sum(p.numel() for p in model.parameters())}
+
+
+@torch.no_grad()
+def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p, 1 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+def _evaluate(model: BaseModel, dataset: DemoDataset, env, episodes: int, seed: int) -> dict:
+    policy = FrozenPolicy(copy.deepcopy(model), dataset.stats, env.num_envs, seed=seed)
+    return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
+
+
+def _write_logs(run_dir: Path, rows: list[dict], evals: list[dict]) -> None:
+    for name, data in (("train_log.csv", rows), ("evals.csv", evals)):
+        if not data:
+            continue
+        tmp = run_dir / (name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(data[0]))
+            writer.writeheader()
+            writer.writerows(data)
+        os.replace(tmp, run_dir / name)
+
+
+def _bar(total: int, label: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=label, unit="step", disable=not enabled or not sys.stderr.isatty())
