@@ -93,11 +93,27 @@ def cmd_quickstart(args) -> int:
             if step.done[0]:
                 break
     print(f"replay of seed {episode.seed}: {'success' if success else 'FAILED'}")
-    return 0 if success else 1
+    if not success:
+        return 1
+    print("\n== a small Behavior Transformer trained on those demos (a few hundred steps) ==")
+    from methods.base.train import resolve_config, train_base
+    from tasks.demos import data_dir
+    from tasks.registry import get_task
+
+    spec = get_task("maniskill/StackCube")
+    config = resolve_config("bet", spec, "quick", QUICKSTART_BASE, seed=0)
+    trained = train_base(spec, result.dataset, config, data_dir() / "base")
+    print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
+          f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
+    return 0
+
+
+QUICKSTART_BASE = ["optim.steps=300", "optim.batch_size=64", "eval.every=300", "eval.episodes=10",
+                   "eval.final_episodes=10"]
 
 
 def cmd_train_base(args) -> int:
-    from methods.base.train import resolve_config, train_base
+    from methods.base.train import checkpoint_near, resolve_config, train_base
     from tasks.demos import data_dir, obtain
     from tasks.registry import get_task
 
@@ -111,6 +127,10 @@ def cmd_train_base(args) -> int:
     result = train_base(spec, demos.dataset, config, data_dir() / "base", force=args.force)
     summary = {"task": spec.id, "arch": args.arch, "profile": args.profile, "demos": str(demos.path),
                **result.summary()}
+    if args.target_success is not None:
+        path, chosen = checkpoint_near(result.run_dir, args.target_success)
+        summary.update(checkpoint=str(path), checkpoint_step=chosen["step"],
+                       checkpoint_eval_success=chosen["success_once"])
     if args.json:
         _emit_json(summary)
         return 0
@@ -118,7 +138,9 @@ def cmd_train_base(args) -> int:
           f"{result.best_step}; final success {result.final_success:.0%} over {result.final_episodes} "
           f"fresh episodes; {result.steps} steps in {result.wall_time:.0f} s"
           + (" (cached)" if result.cached else ""))
-    print(f"checkpoint: {result.checkpoint}")
+    print(f"checkpoint: {summary['checkpoint']}" + (
+        f" (step {summary['checkpoint_step']}, selection success {summary['checkpoint_eval_success']:.0%})"
+        if args.target_success is not None else ""))
     return 0
 
 
@@ -159,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"demos to use (generated ManiSkill default: {QUICK_NUM_DEMOS} quick, 1000 paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
+    p.add_argument("--target-success", type=float, default=None,
+                   help="report the evaluated checkpoint closest to this success (a weak base)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_train_base)
 

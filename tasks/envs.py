@@ -164,9 +164,8 @@ class VecTaskEnv:
         n = self.num_envs
         reward, success = np.zeros(n, np.float32), np.zeros(n, bool)
         terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
-        final_obs = np.empty_like(self._obs)
+        final_obs = self._obs.copy()
         episodes = []
-        final_obs[:] = self._obs
         for i, env in enumerate(self.envs):
             if active is not None and not active[i]:
                 continue

@@ -22,12 +22,14 @@ def import_maniskill():
     ensure_vulkan()
     import mani_skill.envs  # noqa: F401  (registers the envs)
 
-    if not has_nvidia_gpu():  # the CPU render device is the expected choice here, not a problem
-        logging.getLogger("mani_skill").addFilter(
-            lambda record: "CUDA device was not found" not in record.getMessage())
 
     _register_split_envs()
     return importlib.import_module("mani_skill")
+
+
+def render_backend() -> str:
+    """SAPIEN's render device: the GPU where there is one, else the CPU (lavapipe), said explicitly."""
+    return "gpu" if has_nvidia_gpu() else "sapien_cpu"
 
 
 def missing_assets(env_id: str) -> list[str]:
@@ -79,7 +81,8 @@ def make_env(spec: TaskSpec, model_split: str = "target") -> gym.Env:
     try:
         env = gym.make(
             env_id, obs_mode="state", control_mode=spec.control_mode, sim_backend="physx_cpu",
-            render_mode=None, reward_mode="sparse", max_episode_steps=spec.horizon, **kwargs,
+            render_mode=None, render_backend=render_backend(), reward_mode="sparse",
+            max_episode_steps=spec.horizon, **kwargs,
         )
     except RuntimeError as error:
         raise (explain_vulkan_failure(error) or error) from error

@@ -85,10 +85,11 @@ def _init_worker(env_id: str, control_mode: str) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; the workers are the parallelism
-    from tasks.maniskill import import_maniskill
+    from tasks.maniskill import import_maniskill, render_backend
 
     import_maniskill()
-    common = dict(sim_backend="physx_cpu", render_mode=None, max_episode_steps=GENERATION_STEP_LIMIT)
+    common = dict(sim_backend="physx_cpu", render_mode=None, render_backend=render_backend(),
+                  max_episode_steps=GENERATION_STEP_LIMIT)
     _WORKER["env_id"], _WORKER["control_mode"] = env_id, control_mode
     _WORKER["planner_env"] = _ActionLog(gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", **common))
     _WORKER["state_env"] = _StateLog(gym.make(env_id, obs_mode="state", control_mode=control_mode, **common))

@@ -105,15 +105,17 @@ def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
         if suite == "adroit" and arch != "diffusion":
             evals = replace(evals, every=500)
         return BaseTrainConfig(arch, model, optim, evals)
-    # quick: minutes on a 2-core CPU
+    # quick: a few minutes per run on a 2-core CPU (measured step costs: BeT ~100 ms and
+    # Diffusion Policy ~250 ms at batch 64, RNN ~130 ms, MLP/CNN < 50 ms at batch 256)
     if arch == "diffusion":
-        optim = OptimConfig(steps=4000, batch_size=128, lr=1e-3, weight_decay=1e-6, beta1=0.95,
-                            warmup=200, ema_decay=0.99)
-    elif arch == "bet":
-        optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=2e-4, warmup=100)
+        optim = OptimConfig(steps=1500, batch_size=64, lr=1e-3, weight_decay=1e-6, beta1=0.95,
+                            warmup=100, ema_decay=0.99)
+    elif arch in ("bet", "rnn"):
+        optim = OptimConfig(steps=2000, batch_size=64, lr=1e-3, weight_decay=2e-4, warmup=100)
     else:
-        optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=1e-4)
-    return BaseTrainConfig(arch, model, optim, EvalConfig(every=1000, episodes=20, final_episodes=100))
+        optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=1e-4, warmup=100)
+    every = optim.steps // 4
+    return BaseTrainConfig(arch, model, optim, EvalConfig(every=every, episodes=20, final_episodes=100))
 
 
 def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str], seed: int) -> BaseTrainConfig:
@@ -220,6 +222,16 @@ def _result_from(run_dir: Path, cached: bool) -> BaseTrainResult:
                            best_eval_success=r["best_eval_success"], best_step=r["best_step"],
                            final_success=r["final_success"], final_episodes=r["final_episodes"],
                            steps=r["steps"], wall_time=r["wall_time"], evals=r["evals"])
+
+
+def checkpoint_near(run_dir: Path, target_success: float) -> tuple[Path, dict]:
+    """The evaluated checkpoint whose selection success is closest to ``target_success``.
+
+    The paper also refines a deliberately weak base; every evaluated checkpoint is kept for this.
+    """
+    evals = json.loads((run_dir / "result.json").read_text())["evals"]
+    best = min(evals, key=lambda e: (abs(e["success_once"] - target_success), e["step"]))
+    return run_dir / "checkpoints" / best["checkpoint"], best
 
 
 def _lr_lambda(optim: OptimConfig):

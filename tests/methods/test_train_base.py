@@ -1,0 +1,53 @@
+"""`bench train-base` end to end on a real Adroit env with a tiny budget."""
+
+import json
+
+import pytest
+
+from bench.cli import main
+from methods.base.frozen import load_frozen_policy
+from tests.conftest import write_flat_npz
+
+TINY = ["--set", "optim.steps=20", "--set", "eval.every=10", "--set", "eval.episodes=2",
+        "--set", "eval.final_episodes=3", "--set", "eval.envs=2"]
+
+
+@pytest.fixture(scope="module")
+def door_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "door.npz"
+    write_flat_npz(path, 39, 28, [40, 30, 50])
+    return path
+
+
+def train(capsys, door_file, *extra):
+    code = main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file), "--json", *TINY, *extra])
+    assert code == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_train_base_writes_a_selected_checkpoint_and_is_cached(capsys, door_file, tmp_path):
+    first = train(capsys, door_file)
+    assert not first["cached"] and first["steps"] == 20 and first["eval_episodes"] == 3
+    run = json.loads(open(first["run_dir"] + "/result.json").read())
+    assert [e["step"] for e in run["evals"]] == [10, 20]
+    assert all(e["episodes"] == 2 for e in run["evals"])
+    assert run["best_eval_success"] == max(e["success_once"] for e in run["evals"])
+    policy = load_frozen_policy(first["checkpoint"], num_envs=2, task_id="adroit/Door", expect_dims=(39, 28))
+    assert policy.chunk_len == 1
+    again = train(capsys, door_file)
+    assert again["cached"] and again["checkpoint"] == first["checkpoint"]
+    other_seed = train(capsys, door_file, "--seed", "1")
+    assert other_seed["run_dir"] != first["run_dir"]
+    weak = train(capsys, door_file, "--target-success", "0.0")
+    assert weak["checkpoint"].endswith(("step10.pt", "step20.pt"))
+
+
+def test_bad_overrides_fail_before_any_work(capsys, door_file):
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "optim.stepz=3"]) == 2
+    err = capsys.readouterr().err
+    assert "did you mean 'optim.steps'" in err and err.count("\n") == 1
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "optim.steps=0"]) == 2
+    assert main(["train-base", "adroit/Pen", "--arch", "mlp", "--demos", str(door_file)]) == 2
+    assert "does not match adroit/Pen" in capsys.readouterr().err
