@@ -113,19 +113,12 @@ QUICKSTART_BASE = ["optim.steps=300", "optim.batch_size=64", "eval.every=300", "
 
 
 def cmd_train_base(args) -> int:
-    from methods.base.train import checkpoint_near, resolve_config, train_base
-    from tasks.demos import data_dir, obtain
-    from tasks.registry import get_task
+    from methods.base.train import checkpoint_near, obtain_base
 
-    spec = get_task(args.task)
-    config = resolve_config(args.arch, spec, args.profile, args.set, args.seed)  # validate first
-    generated = args.demos is None and args.minari is None and spec.demo_source == "motion_planning"
-    num = args.num_demos or (spec.paper_num_demos if args.profile == "paper" else QUICK_NUM_DEMOS)
-    demos = obtain(spec, num=num if generated else None, from_path=args.demos, minari_id=args.minari)
-    if not generated and args.num_demos:
-        config.num_demos = args.num_demos
-    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=args.force)
-    summary = {"task": spec.id, "arch": args.arch, "profile": args.profile, "demos": str(demos.path),
+    result, demos = obtain_base(args.task, args.arch, args.profile, args.set, args.seed,
+                                demos_path=args.demos, minari_id=args.minari,
+                                num_demos=args.num_demos, force=args.force)
+    summary = {"task": args.task, "arch": args.arch, "profile": args.profile, "demos": str(demos.path),
                **result.summary()}
     if args.target_success is not None:
         path, chosen = checkpoint_near(result.run_dir, args.target_success)
@@ -134,7 +127,7 @@ def cmd_train_base(args) -> int:
     if args.json:
         _emit_json(summary)
         return 0
-    print(f"{spec.id} {args.arch}: best selection success {result.best_eval_success:.0%} at step "
+    print(f"{args.task} {args.arch}: best selection success {result.best_eval_success:.0%} at step "
           f"{result.best_step}; final success {result.final_success:.0%} over {result.final_episodes} "
           f"fresh episodes; {result.steps} steps in {result.wall_time:.0f} s"
           + (" (cached)" if result.cached else ""))
@@ -143,8 +136,6 @@ def cmd_train_base(args) -> int:
         if args.target_success is not None else ""))
     return 0
 
-
-QUICK_NUM_DEMOS = 100
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -178,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", default=None, help="a local demonstration file (.npz/.h5/.hdf5)")
     p.add_argument("--minari", default=None, help="a Minari dataset id")
     p.add_argument("--num-demos", type=int, default=None,
-                   help=f"demos to use (generated ManiSkill default: {QUICK_NUM_DEMOS} quick, 1000 paper)")
+                   help="demos to use (generated ManiSkill default: 100 quick, 1000 paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
     p.add_argument("--target-success", type=float, default=None,

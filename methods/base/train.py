@@ -29,6 +29,7 @@ from methods.base.models import BaseModel, WindowSpec, get_arch
 from methods.config import apply_overrides, to_dict
 from methods.evaluation import evaluate
 from tasks.dataset import DemoDataset
+from tasks.demos import DemoResult
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError, unknown_choice
 from tasks.registry import TaskSpec
@@ -106,9 +107,9 @@ def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
             evals = replace(evals, every=500)
         return BaseTrainConfig(arch, model, optim, evals)
     # quick: a few minutes per run on a 2-core CPU (measured step costs: BeT ~100 ms and
-    # Diffusion Policy ~250 ms at batch 64, RNN ~130 ms, MLP/CNN < 50 ms at batch 256)
+    # Diffusion Policy ~250 ms at batch 64 (~130 ms at 32), RNN ~130 ms, MLP/CNN < 50 ms at batch 256)
     if arch == "diffusion":
-        optim = OptimConfig(steps=1500, batch_size=64, lr=1e-3, weight_decay=1e-6, beta1=0.95,
+        optim = OptimConfig(steps=4000, batch_size=32, lr=1e-3, weight_decay=1e-6, beta1=0.95,
                             warmup=100, ema_decay=0.99)
     elif arch in ("bet", "rnn"):
         optim = OptimConfig(steps=2000, batch_size=64, lr=1e-3, weight_decay=2e-4, warmup=100)
@@ -210,6 +211,42 @@ def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, ro
     (tmp_dir / "result.json").write_text(json.dumps(result, indent=2))
     os.replace(tmp_dir, run_dir)
     return _result_from(run_dir, cached=False)
+
+
+QUICK_NUM_DEMOS = 100  # generated ManiSkill demos used by the quick profile by default
+
+
+def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
+                seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
+                num_demos: int | None = None, force: bool = False,
+                progress: bool = True) -> tuple[BaseTrainResult, DemoResult]:
+    """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
+
+    Args:
+        task: registry id.
+        arch: ``bet``, ``diffusion``, ``mlp``, ``rnn`` or ``cnn``.
+        profile: ``quick`` or ``paper`` training settings.
+        overrides: ``key=value`` config overrides.
+        seed: training seed.
+        demos_path / minari_id: demonstrations from a file or Minari instead of the task default.
+        num_demos: demos to use (generated: how many to generate; files: the first N).
+        force: retrain even if stored.
+        progress: progress bars on a terminal.
+    """
+    from tasks.demos import data_dir, obtain
+    from tasks.registry import get_task
+
+    spec = get_task(task)
+    config = resolve_config(arch, spec, profile, overrides or [], seed)  # validate before any work
+    generated = demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
+    if generated:
+        num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
+        demos = obtain(spec, num=num, progress=progress)
+    else:
+        demos = obtain(spec, from_path=demos_path, minari_id=minari_id)
+        config = replace(config, num_demos=num_demos) if num_demos else config
+    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
+    return result, demos
 
 
 def _jsonable(meta: dict) -> dict:

@@ -51,3 +51,16 @@ def test_bad_overrides_fail_before_any_work(capsys, door_file):
                  "--set", "optim.steps=0"]) == 2
     assert main(["train-base", "adroit/Pen", "--arch", "mlp", "--demos", str(door_file)]) == 2
     assert "does not match adroit/Pen" in capsys.readouterr().err
+
+
+def test_training_is_deterministic_for_a_seed(capsys, door_file):
+    import torch
+
+    first = train(capsys, door_file, "--arch", "bet", "--set", "model.layers=1", "--set", "model.context=3")
+    state = torch.load(first["checkpoint"], weights_only=True)["state_dict"]
+    again = train(capsys, door_file, "--arch", "bet", "--set", "model.layers=1", "--set", "model.context=3",
+                  "--force")
+    assert again["checkpoint"] == first["checkpoint"] and not again["cached"]
+    state_again = torch.load(again["checkpoint"], weights_only=True)["state_dict"]
+    assert all(torch.equal(state[k], state_again[k]) for k in state)
+    assert again["best_eval_success"] == first["best_eval_success"]
