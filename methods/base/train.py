@@ -111,8 +111,9 @@ def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
     if arch == "diffusion":
         optim = OptimConfig(steps=4000, batch_size=32, lr=1e-3, weight_decay=1e-6, beta1=0.95,
                             warmup=100, ema_decay=0.99)
-    elif arch in ("bet", "rnn"):
-        optim = OptimConfig(steps=2000, batch_size=64, lr=1e-3, weight_decay=2e-4, warmup=100)
+    elif arch in ("bet", "rnn"):  # ManiSkill's precise stacking needs more steps than Door
+        optim = OptimConfig(steps=8000 if suite == "maniskill" else 2000, batch_size=64, lr=1e-3,
+                            weight_decay=2e-4, warmup=100)
     else:
         optim = OptimConfig(steps=3000, batch_size=256, lr=1e-3, weight_decay=1e-4, warmup=100)
     every = optim.steps // 4
