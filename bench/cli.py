@@ -95,7 +95,8 @@ def cmd_quickstart(args) -> int:
     print(f"replay of seed {episode.seed}: {'success' if success else 'FAILED'}")
     if not success:
         return 1
-    print("\n== a small Behavior Transformer trained on those demos (a few hundred steps) ==")
+    print("\n== a tiny Behavior Transformer on those demos (a pipeline check, not a good policy: "
+          "`bench train-base` trains real ones) ==")
     from methods.base.train import resolve_config, train_base
     from tasks.demos import data_dir
     from tasks.registry import get_task

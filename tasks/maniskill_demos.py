@@ -155,6 +155,10 @@ def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None
                 else:
                     kept[s] = episode
                     bar.update(1)
+                    if progress and bar.disable and len(kept) % max(1, num // 10) == 0:
+                        # plain lines instead of a bar when stderr is a log file
+                        print(f"demos {spec.id}: {len(kept)}/{num} kept, {len(failures)} failed, "
+                              f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
                 bar.set_postfix(failed=len(failures))
     bar.close()
     episodes = [kept[s] for s in sorted(kept)]

@@ -330,6 +330,10 @@ def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_di
                 if metrics["success_once"] > best[0]:  # strict: the first maximum is kept
                     best = (metrics["success_once"], step)
                     shutil.copyfile(ckpt, run_dir / "best.pt")
+                if progress and bar.disable:  # plain lines instead of a bar in log files
+                    print(f"{config.arch} {spec.id}: step {step}/{o.steps}, eval success "
+                          f"{metrics['success_once']:.2f}, best {best[0]:.2f}, "
+                          f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
                 _write_logs(run_dir, log_rows, evals)
             bar.update(1)
         bar.close()
