@@ -320,6 +320,7 @@ def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_di
                                  "wall_time": round(time.time() - start, 2)})
                 losses = []
                 bar.set_postfix(loss=f"{mean_loss:.4f}", best=f"{max(best[0], 0):.2f}")
+                _write_logs(run_dir, log_rows, evals)
             if step % config.eval.every == 0 or step == o.steps:
                 policy_model = ema if ema is not None else model
                 metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed)
