@@ -97,13 +97,9 @@ def cmd_quickstart(args) -> int:
         return 1
     print("\n== a tiny Behavior Transformer on those demos (a pipeline check, not a good policy: "
           "`bench train-base` trains real ones) ==")
-    from methods.base.train import resolve_config, train_base
-    from tasks.demos import data_dir
-    from tasks.registry import get_task
+    from methods.base.train import obtain_base
 
-    spec = get_task("maniskill/StackCube")
-    config = resolve_config("bet", spec, "quick", QUICKSTART_BASE, seed=0)
-    trained = train_base(spec, result.dataset, config, data_dir() / "base")
+    trained, _ = obtain_base("maniskill/StackCube", "bet", "quick", QUICKSTART_BASE, num_demos=args.num)
     print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
           f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
     return 0

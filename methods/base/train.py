@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from methods.base.frozen import FrozenPolicy, Normalizer, save_checkpoint
+from methods.base.frozen import FrozenPolicy, Normalizer, load_model, save_checkpoint
 from methods.base.models import BaseModel, WindowSpec, get_arch
 from methods.config import apply_overrides, to_dict
 from methods.evaluation import evaluate
@@ -339,8 +339,6 @@ def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_di
             bar.update(1)
         bar.close()
         train_time = time.time() - start
-        from methods.base.frozen import load_model
-
         best_model, stats, _ = load_model(run_dir / "best.pt", spec.id)
         final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1)
     finally:
