@@ -134,6 +134,24 @@ def cmd_train_base(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from methods.online import train_online
+
+    summary = train_online(args.task, args.method, base=args.base, seed=args.seed, profile=args.profile,
+                           steps=args.steps, overrides=args.set, out=args.out, base_checkpoint=args.base_ckpt,
+                           demos=args.demos, plugins=args.plugin, force=args.force)
+    if args.json:
+        _emit_json({"task": args.task, "method": args.method, "base": args.base, "seed": args.seed, **summary})
+    elif summary["status"] == "done":
+        note = " (already done)" if summary.get("skipped") else ""
+        print(f"{args.task} {args.method} seed {args.seed}: success {summary['base_success']:.2f} at step 0 -> "
+              f"{summary['final_success']:.2f} final (best {summary['best_success']:.2f}) after "
+              f"{summary['env_steps']} env steps, {summary['env_steps_per_s']} env-steps/s{note}")
+        print(f"run directory: {summary['run_dir']}")
+    else:
+        print(f"run {summary['status']}: {summary['error']} ({summary['run_dir']})", file=sys.stderr)
+    return 0 if summary["status"] == "done" else 1
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
@@ -173,6 +191,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report the evaluated checkpoint closest to this success (a weak base)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_train_base)
+
+    p = sub.add_parser("train", help="one online run: a method refines a base policy on a task")
+    p.add_argument("task", help="task id, e.g. adroit/Door")
+    p.add_argument("--method", required=True, help="policy_decorator, residual_rl, jsrl, base, sac, or a plugin's")
+    p.add_argument("--base", default="bet", help="base architecture (bet, diffusion, mlp, rnn, cnn; default bet)")
+    p.add_argument("--base-ckpt", default=None, help="use this base checkpoint instead of the stored/trained one")
+    p.add_argument("--demos", default=None, help="demonstrations to train the base on, if it must be trained")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", default="quick", choices=["quick", "paper"])
+    p.add_argument("--steps", type=int, default=None, help="env steps of training (overrides the profile)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. method.alpha=0.1 or sac.batch_size=256")
+    p.add_argument("--out", default=None, help="run directory (default results/train/TASK/METHOD/VARIANT/seed=S)")
+    p.add_argument("--plugin", action="append", default=[], metavar="FILE.py", help="import a file that registers methods")
+    p.add_argument("--force", action="store_true", help="delete the run directory and start over")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")
     p.add_argument("--num", type=int, default=10, help="StackCube demos to generate (default 10)")

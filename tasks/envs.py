@@ -184,12 +184,22 @@ class VecTaskEnv:
             episodes=episodes,
         )
 
+    def restart(self, indices: list[int]) -> torch.Tensor:
+        """End the chosen envs' episodes unreported and begin their next ones (the seed
+        sequence continues); returns all obs."""
+        for i in indices:
+            self._reset_one(i)
+        return torch.from_numpy(self._obs.copy())
+
     def state_dict(self) -> dict:
-        """Episode counters, enough to continue the seed sequence after a restart."""
-        return {"seed": self.seed, "episode_counts": list(self.episode_counts)}
+        """Episode counters and the seeds of the episodes running now, enough to continue the
+        seed sequence after a restart (``reset_envs(range(N), current_seeds)`` restarts them)."""
+        return {"seed": self.seed, "episode_counts": list(self.episode_counts),
+                "current_seeds": list(self.current_seeds)}
 
     def load_state_dict(self, state: dict) -> None:
         self.seed, self.episode_counts = state["seed"], list(state["episode_counts"])
+        self.current_seeds = list(state.get("current_seeds", self.current_seeds))
 
     def close(self) -> None:
         for env in self.envs:

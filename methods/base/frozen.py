@@ -10,6 +10,7 @@ methods call ``act`` once per env step, ``reset(mask)`` for envs that started a 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -69,6 +70,8 @@ class FrozenPolicy:
         self._fresh = torch.ones(num_envs, dtype=torch.bool)  # no observation seen this episode
         self._queue = torch.zeros(num_envs, self.chunk_len, self.act_dim)
         self._queue_pos = torch.full((num_envs,), self.chunk_len)  # chunk_len means empty
+        self.chunk_started = torch.zeros(num_envs, dtype=torch.bool)
+        self.compute_seconds = 0.0  # time spent in the model (for the engine's time split)
 
     def reset(self, env_mask: torch.Tensor | None = None) -> None:
         """Forget history and queued actions of the envs in ``env_mask`` (all if None)."""
@@ -90,17 +93,35 @@ class FrozenPolicy:
         return history
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        """The base action for each env at ``obs`` (N, obs_dim); advances history and chunks."""
-        self._history = self._pushed(self._check(obs))
-        self._fresh[:] = False
-        need = self._queue_pos >= self.chunk_len
+    def act(self, obs: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        """The base action for each env at ``obs`` (N, obs_dim); advances history and chunks.
+
+        Only envs in ``active`` (default all) advance; the others' rows of the result are
+        meaningless. ``chunk_started`` tells which envs began a new chunk in this call.
+        """
+        obs = self._check(obs)
+        active = torch.ones(self.num_envs, dtype=torch.bool) if active is None else active.bool()
+        history = self._pushed(obs)
+        self._history[active] = history[active]
+        self._fresh &= ~active
+        need = active & (self._queue_pos >= self.chunk_len)
         if need.any():
-            self._queue[need] = self.model.predict(self._history[need], self.generator)
+            self._queue[need] = self._predict(self._history[need], self.generator)
             self._queue_pos[need] = 0
-        action = self._queue[torch.arange(self.num_envs), self._queue_pos]
-        self._queue_pos += 1
+        self.chunk_started = need
+        action = self._queue[torch.arange(self.num_envs), self._queue_pos.clamp(max=self.chunk_len - 1)]
+        self._queue_pos += active.long()
         return self.norm.unaction(action)
+
+    def _predict(self, history: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        start = time.perf_counter()
+        out = self.model.predict(history, generator)
+        self.compute_seconds += time.perf_counter() - start
+        return out
+
+    def current_chunk(self) -> torch.Tensor:
+        """(N, chunk_len, act_dim): every env's current chunk, in env action units."""
+        return self.norm.unaction(self._queue)
 
     @torch.no_grad()
     def peek(self, next_obs: torch.Tensor, continuing: torch.Tensor | None = None) -> torch.Tensor:
@@ -113,17 +134,41 @@ class FrozenPolicy:
         """
         next_obs = self._check(next_obs)
         continuing = torch.ones(self.num_envs, dtype=torch.bool) if continuing is None else continuing.bool()
-        saved_fresh = self._fresh.clone()
-        self._fresh |= ~continuing
-        history = self._pushed(next_obs)
-        self._fresh = saved_fresh
+        history = self._peek_history(next_obs, continuing)
         queued = continuing & (self._queue_pos < self.chunk_len)
         action = torch.empty(self.num_envs, self.act_dim)
         if queued.any():
             action[queued] = self._queue[queued, self._queue_pos[queued]]
         if (~queued).any():
-            action[~queued] = self.model.predict(history[~queued], self.peek_generator)[:, 0]
+            action[~queued] = self._predict(history[~queued], self.peek_generator)[:, 0]
         return self.norm.unaction(action)
+
+    @torch.no_grad()
+    def peek_chunk(self, next_obs: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """A fresh chunk (n, chunk_len, act_dim) at ``next_obs`` for the envs in ``rows``,
+        continuing their histories, ignoring queued actions and changing no state. Online
+        methods use it for the base action at an episode's final observation."""
+        history = self._peek_history(self._check(next_obs), torch.ones(self.num_envs, dtype=torch.bool))
+        return self.norm.unaction(self._predict(history[rows], self.peek_generator))
+
+    def _peek_history(self, next_obs: torch.Tensor, continuing: torch.Tensor) -> torch.Tensor:
+        saved_fresh = self._fresh.clone()
+        self._fresh |= ~continuing
+        history = self._pushed(next_obs)
+        self._fresh = saved_fresh
+        return history
+
+    def state_dict(self) -> dict:
+        """Per-env histories, queues and sampling RNGs, so a resumed rollout continues exactly."""
+        return {"history": self._history.clone(), "fresh": self._fresh.clone(), "queue": self._queue.clone(),
+                "queue_pos": self._queue_pos.clone(), "generator": self.generator.get_state(),
+                "peek_generator": self.peek_generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._history, self._fresh = state["history"].clone(), state["fresh"].clone()
+        self._queue, self._queue_pos = state["queue"].clone(), state["queue_pos"].clone()
+        self.generator.set_state(state["generator"])
+        self.peek_generator.set_state(state["peek_generator"])
 
 
 # ---- checkpoints -------------------------------------------------------------------------------

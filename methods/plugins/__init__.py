@@ -1,0 +1,1 @@
+"""Built-in methods, one small file each, registered on import (see ``methods.method``)."""

@@ -1,0 +1,135 @@
+"""``jsrl``: Jump-Start RL (Uchendu et al. 2023) with the base as guide (methods_spec section 3).
+
+In each training episode the base acts for the first h decisions, then a fresh full-action SAC
+policy; all transitions go into one buffer. h starts at the mean length of the base's
+successful step-0 evaluation episodes and moves ``step`` decisions back whenever the
+moving-average success of the combined policy (evaluated at h after each reported
+evaluation) is within ``tolerance`` of the best so far. Reported evaluations use the learned
+policy alone (h = 0) and record h.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import torch
+
+from methods.method import CURRICULUM, EVAL, EVAL_BASE, ActOut, BaseDrivenMethod, register_method
+
+
+@dataclass
+class JSRLConfig:
+    """Args:
+    step: decisions h moves back per curriculum stage (paper: 10).
+    window: evaluations in the moving average of the combined policy's success.
+    tolerance: relative tolerance to the best moving average for moving on.
+    curriculum_episodes: episodes of each combined-policy evaluation (None: as the reported one).
+    """
+
+    step: int = 10
+    window: int = 1
+    tolerance: float = 0.05
+    curriculum_episodes: int | None = None
+
+    def __post_init__(self):
+        if self.step < 1 or self.window < 1 or not 0 <= self.tolerance < 1:
+            raise ValueError("step and window must be >= 1 and tolerance in [0, 1)")
+
+
+@register_method
+class JSRL(BaseDrivenMethod):
+    name = "jsrl"
+    Config = JSRLConfig
+    description = "Jump-Start RL: the base guides the first h steps, a new SAC policy the rest"
+
+    def __init__(self, cfg: JSRLConfig, ctx):
+        super().__init__(cfg, ctx)
+        self.h: int | None = None  # set from the step-0 base evaluation
+        self.t = torch.zeros(ctx.num_envs, dtype=torch.long)  # decisions into each training episode
+        self.eval_t = torch.zeros(ctx.eval_envs, dtype=torch.long)
+        self.eval_h = 0
+        self.successes: deque[float] = deque(maxlen=cfg.window)
+        self.best: float | None = None
+        self.tolerated = 0.0
+
+    def extra_fields(self):
+        return {}
+
+    @property
+    def horizon(self) -> int:
+        return self.h if self.h is not None else self.spec.horizon
+
+    def act(self, obs, mode, step):
+        n = len(obs)
+        guided = self.t < self.horizon
+        action = self.policy_output(obs, mode)
+        if guided.any():
+            self.base.act(obs, guided)  # only guided envs feed the guide (its history starts with the episode)
+            action[guided] = self.base.current_chunk()[guided].flatten(1)
+        self.t += 1
+        return ActOut(action.view(n, self.chunk, self.act_dim), action)
+
+    def observe(self, obs, active):
+        self.base.act(obs, active & (self.t <= self.horizon))
+
+    def after_decision(self, next_obs, final_obs, done):
+        self.base.reset(done)
+        self.t[done] = 0
+        return {}
+
+    def reset_eval(self, mask):
+        super().reset_eval(mask)
+        self.eval_t[mask] = 0
+
+    def eval_act(self, obs, mode):
+        if mode == EVAL_BASE:
+            return self.eval_step(obs, EVAL_BASE)[0]
+        h = self.horizon * self.chunk if mode == CURRICULUM else 0  # in env steps
+        guided = self.eval_t < h
+        action = self.policy_output(obs, EVAL) if self.chunk == 1 else self._learned_chunk_step(obs)
+        if guided.any():
+            base = self.eval_base.act(obs, guided)
+            action[guided] = base[guided]
+        self.eval_t += 1
+        return action
+
+    def _learned_chunk_step(self, obs):
+        """The learned policy's action this env step, from its chunk queried at chunk starts."""
+        pos = self.eval_t % self.chunk
+        start = pos == 0
+        if start.any():
+            self._eval_out[start] = self.policy_output(obs[start], EVAL).view(-1, self.chunk, self.act_dim)
+        return self._eval_out[torch.arange(len(obs)), pos].clone()
+
+    def on_eval(self, engine, result, step):
+        if step == 0:  # the base alone: h0 = mean length of its successful episodes, in decisions
+            lengths = result.successful_lengths()
+            mean_len = sum(lengths) / len(lengths) if lengths else self.spec.horizon
+            self.h = max(0, round(mean_len / self.chunk))
+            return {"jsrl_h": self.h}
+        curriculum = engine.evaluate(CURRICULUM, self.cfg.curriculum_episodes)
+        self.successes.append(curriculum.success_once)
+        moved = False
+        if len(self.successes) == self.successes.maxlen:
+            m = sum(self.successes) / len(self.successes)
+            if self.best is None:
+                self.best = m
+            elif m >= self.tolerated and self.h > 0:
+                self.h, moved = max(0, self.h - self.cfg.step), True
+            if m >= self.best:
+                self.best, self.tolerated = m, m - self.cfg.tolerance * abs(m)
+        return {"jsrl_h": self.h, "jsrl_combined_success": curriculum.success_once, "jsrl_moved": moved}
+
+    def train_metrics(self):
+        return {"jsrl_h": float(self.horizon)}
+
+    def state_dict(self):
+        return {**super().state_dict(), "h": self.h, "t": self.t.clone(), "successes": list(self.successes),
+                "best": self.best, "tolerated": self.tolerated}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.h, self.t = state["h"], state["t"].clone()
+        self.successes = deque(state["successes"], maxlen=self.cfg.window)
+        self.best, self.tolerated = state["best"], state["tolerated"]

@@ -1,0 +1,161 @@
+"""``policy_decorator`` and ``residual_rl``: a residual SAC policy on a frozen base.
+
+Executed action ``a = a_base + alpha * m * a_res`` with ``a_res`` a tanh-Gaussian in (-1, 1)
+and ``m ~ Bernoulli(min(t / H, 1))`` per env per decision (the progressive exploration
+schedule; t counts decisions summed over envs, as the official code). The buffer stores the
+masked residual (0 where the base acted alone) and the base actions at s and s'. With a chunked
+base the residual spans the executed chunk (methods_spec section 1).
+
+The paper's component ablation is three switches: ``residual`` (off: the learned policy outputs
+the whole action and replaces the base where m = 1), ``progressive`` (off: m = 1) and
+``bounded`` (off: alpha = 1). ``residual_rl`` is the same with neither control.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from methods.method import EVAL_BASE, EXPLORE, WARMUP, ActOut, BaseDrivenMethod, register_method
+
+ACTOR_INPUTS = ("obs", "obs+base_action")
+CRITIC_INPUTS = ("sum", "concat", "res")
+GENERIC_HPARAMS = (100_000, 0.1)  # H, alpha for tasks and bases the paper gives none for
+
+
+@dataclass
+class DecoratorConfig:
+    """Args:
+    alpha: bound of the residual (None: the task registry's paper value for this base).
+    H: steps (decisions over all envs) until the residual is always used (None: registry).
+    actor_input: ``obs`` or ``obs+base_action``.
+    critic_input: the critic's action: ``sum`` (a_base + alpha a_res), ``concat`` ([a_res, a_base])
+        or ``res`` (a_res).
+    residual: learn a residual on the base (off: the learned policy acts instead of the base).
+    progressive: the progressive exploration schedule (off: the residual is always used).
+    bounded: scale the residual by alpha (off: alpha = 1).
+    """
+
+    alpha: float | None = None
+    H: int | None = None
+    actor_input: str = "obs"
+    critic_input: str = "sum"
+    residual: bool = True
+    progressive: bool = True
+    bounded: bool = True
+
+    def __post_init__(self):
+        if self.alpha is not None and self.alpha <= 0:
+            raise ValueError(f"alpha must be > 0, got {self.alpha}")
+        if self.H is not None and self.H < 0:
+            raise ValueError(f"H must be >= 0, got {self.H}")
+        if self.actor_input not in ACTOR_INPUTS:
+            raise ValueError(f"actor_input must be one of {', '.join(ACTOR_INPUTS)}; got {self.actor_input!r}")
+        if self.critic_input not in CRITIC_INPUTS:
+            raise ValueError(f"critic_input must be one of {', '.join(CRITIC_INPUTS)}; got {self.critic_input!r}")
+
+
+@register_method
+class PolicyDecorator(BaseDrivenMethod):
+    name = "policy_decorator"
+    Config = DecoratorConfig
+    description = "residual SAC with bounded residuals and progressive exploration (Yuan et al. 2025)"
+
+    def __init__(self, cfg: DecoratorConfig, ctx):
+        super().__init__(cfg, ctx)
+        paper = ctx.spec.decorator_hparams.get(ctx.base_arch) or ctx.spec.decorator_hparams.get(
+            "diffusion" if self.chunk > 1 else "bet")
+        default_H, default_alpha = (paper.H, paper.alpha) if paper else GENERIC_HPARAMS
+        self.H = default_H if cfg.H is None else cfg.H
+        alpha = default_alpha if cfg.alpha is None else cfg.alpha
+        self.alpha = alpha if cfg.bounded else 1.0
+        self.eps = 0.0
+        self.used_fraction = 0.0
+
+    def resolved(self) -> dict:
+        return {"alpha": self.alpha, "H": self.H}
+
+    @property
+    def actor_in_dim(self) -> int:
+        return self.obs_dim + (self.actor_out_dim if self.cfg.actor_input == "obs+base_action" else 0)
+
+    @property
+    def critic_action_dim(self) -> int:
+        return 2 * self.actor_out_dim if self.cfg.residual and self.cfg.critic_input == "concat" else self.actor_out_dim
+
+    def schedule(self, step: int) -> float:
+        if not self.cfg.progressive or self.H == 0:
+            return 1.0
+        return min(step / self.H, 1.0)
+
+    def _actor_in(self, obs, base):
+        return torch.cat([obs, base], -1) if self.cfg.actor_input == "obs+base_action" else obs
+
+    def act(self, obs, mode, step):
+        n = len(obs)
+        base = self.base_chunk(obs)
+        out = self.policy_output(obs, mode, self._actor_in(obs, base))
+        if mode in (WARMUP, EXPLORE):
+            self.eps = self.schedule(step)
+            mask = (torch.rand(n, 1, generator=self.generator) < self.eps).float()
+            self.used_fraction = float(mask.mean())
+        else:
+            mask = torch.ones(n, 1)
+        if self.cfg.residual:
+            stored = out * mask
+            action = base + self.alpha * stored
+        else:
+            action = mask * self.alpha * out + (1 - mask) * base
+            stored = action
+        return ActOut(action.view(n, self.chunk, self.act_dim), stored, {"base": base})
+
+    def eval_act(self, obs, mode):
+        base, out = self.eval_step(obs, mode)
+        if out is None:
+            return base
+        return base + self.alpha * out if self.cfg.residual else self.alpha * out
+
+    def eval_output(self, obs, base_chunk, mode):
+        return self.policy_output(obs, mode, self._actor_in(obs, base_chunk))
+
+    def actor_input(self, obs, batch, next_state):
+        return self._actor_in(obs, batch["base_next" if next_state else "base"])
+
+    def critic_action(self, actor_out, batch, next_state):
+        if not self.cfg.residual:
+            return actor_out
+        base = batch["base_next" if next_state else "base"]
+        if self.cfg.critic_input == "sum":
+            return base + self.alpha * actor_out
+        if self.cfg.critic_input == "concat":
+            return torch.cat([actor_out, base], -1)
+        return actor_out
+
+    def train_metrics(self):
+        return {"epsilon": self.eps, "residual_used": self.used_fraction}
+
+
+@dataclass
+class ResidualConfig:
+    """Args:
+    actor_input / critic_input: as for policy_decorator.
+    """
+
+    actor_input: str = "obs"
+    critic_input: str = "sum"
+
+    def __post_init__(self):
+        DecoratorConfig(actor_input=self.actor_input, critic_input=self.critic_input)  # same checks
+
+
+@register_method
+class ResidualRL(PolicyDecorator):
+    name = "residual_rl"
+    Config = ResidualConfig
+    description = "residual SAC without bound or schedule (Johannink et al. 2019, Silver et al. 2018)"
+
+    def __init__(self, cfg: ResidualConfig, ctx):
+        super().__init__(DecoratorConfig(actor_input=cfg.actor_input, critic_input=cfg.critic_input,
+                                         progressive=False, bounded=False), ctx)
+        self.cfg_public = cfg

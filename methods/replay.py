@@ -1,0 +1,52 @@
+"""A replay buffer preallocated as tensors: one row per decision of one env.
+
+Fields and their widths are declared once (``obs``, ``next_obs``, ``actor_out``, ``reward``,
+``terminated`` plus whatever extras a method stores, such as the base action at s and s');
+``add`` writes N rows at once, ``sample`` gathers a batch with the run's generator.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, fields: dict[str, int], device: torch.device | str = "cpu"):
+        if capacity < 1:
+            raise ValueError(f"buffer capacity must be >= 1, got {capacity}")
+        self.capacity, self.device = capacity, torch.device(device)
+        self.fields = dict(fields)
+        self.data = {name: torch.zeros((capacity, width) if width else (capacity,), device=self.device)
+                     for name, width in self.fields.items()}
+        self.pos, self.size = 0, 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, rows: dict[str, torch.Tensor]) -> None:
+        """Append n rows (every declared field, first dim n); overwrites the oldest when full."""
+        missing = set(self.fields) - set(rows)
+        if missing:
+            raise KeyError(f"replay rows lack fields {sorted(missing)}")
+        n = len(rows["reward"])
+        idx = (torch.arange(n) + self.pos) % self.capacity
+        for name in self.fields:
+            self.data[name][idx.to(self.device)] = rows[name].to(self.device, torch.float32).reshape(
+                self.data[name][:n].shape)
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator).to(self.device)
+        return {name: t[idx] for name, t in self.data.items()}
+
+    def state_dict(self) -> dict:
+        return {"pos": self.pos, "size": self.size, "fields": self.fields,
+                "data": {name: t[:self.size].cpu() for name, t in self.data.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["fields"] != self.fields:
+            raise ValueError(f"stored buffer has fields {state['fields']}, this run {self.fields}")
+        self.pos, self.size = state["pos"], state["size"]
+        for name, t in state["data"].items():
+            self.data[name][:self.size] = t.to(self.device)

@@ -1,0 +1,240 @@
+"""The SAC core every online method shares: networks, losses and one update step.
+
+Networks follow the Policy Decorator code (methods_spec section 0): a 3x256 ReLU actor with
+mean and log-std heads (orthogonal init, std 0.01, so a fresh actor outputs ~0 with tiny
+noise), a tanh-squashed Gaussian, twin 3x256 critics with Polyak targets, automatic entropy
+tuning. For speed on CPU the two critics are one ``EnsembleMLP`` (batched matmuls), the
+Polyak update is one fused foreach op, and nothing in an update waits on the host: losses
+stay tensors until the engine logs them.
+
+Methods customise the update through hooks on ``methods.method.Method`` (actor input,
+critic action map, target, extra critic loss, actor loss), never by copying it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass
+class SACConfig:
+    """SAC settings (paper appendix ``tab:shared_hp``; official code notes 1.7).
+
+    Args:
+        gamma: discount per decision (per chunk for chunked bases).
+        tau: Polyak rate of the target critics.
+        batch_size: transitions per update.
+        actor_lr / critic_lr: Adam learning rates (the entropy coefficient uses critic_lr).
+        training_freq: collected decisions (summed over envs) between rounds of updates.
+        utd: updates per collected decision; a round runs ``training_freq * utd`` updates.
+        learning_starts: decisions collected (random residual) before the first update.
+        hidden: hidden widths of actor and critics.
+        num_critics: size of the critic ensemble (2 = twin critics).
+        max_grad_norm: gradient-norm clip per network.
+        init_entropy_coef: starting entropy coefficient (official: 1.0).
+        autotune: learn the entropy coefficient toward ``target_entropy``.
+        target_entropy: None means -(actor output dim).
+        log_std_min / log_std_max: range the log-std head is squashed into.
+        buffer_size: replay capacity in decisions; None keeps every transition of the run.
+    """
+
+    gamma: float = 0.97
+    tau: float = 0.01
+    batch_size: int = 1024
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    training_freq: int = 64
+    utd: float = 0.25
+    learning_starts: int = 8000
+    hidden: tuple[int, ...] = (256, 256, 256)
+    num_critics: int = 2
+    max_grad_norm: float = 50.0
+    init_entropy_coef: float = 1.0
+    autotune: bool = True
+    target_entropy: float | None = None
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    buffer_size: int | None = None
+
+    def __post_init__(self):
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        for name in ("batch_size", "training_freq", "num_critics"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.utd <= 0 or self.init_entropy_coef <= 0 or self.learning_starts < 0:
+            raise ValueError("utd and init_entropy_coef must be > 0 and learning_starts >= 0")
+
+    @property
+    def updates_per_round(self) -> int:
+        return max(1, round(self.training_freq * self.utd))
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SquashedGaussianActor(nn.Module):
+    """MLP -> (mean, log-std) -> tanh(Normal) in [-1, 1]^out_dim."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], log_std_range: tuple[float, float]):
+        super().__init__()
+        self.trunk = nn.Sequential(_mlp([in_dim, *hidden]), nn.ReLU())
+        self.mean = nn.Linear(hidden[-1], out_dim)
+        self.log_std = nn.Linear(hidden[-1], out_dim)
+        for head in (self.mean, self.log_std):  # starts near a zero, near-deterministic output
+            nn.init.orthogonal_(head.weight, gain=0.01)
+            nn.init.zeros_(head.bias)
+        self.log_std_min, self.log_std_max = log_std_range
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None,
+                deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Returns (action in [-1, 1], log-prob or None when deterministic)."""
+        h = self.trunk(x)
+        mean = self.mean(h)
+        if deterministic:
+            return torch.tanh(mean), None
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(self.log_std(h)) + 1)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        u = mean + log_std.exp() * noise
+        # log N(u) - log|d tanh(u)/du|, the latter written stably as 2(log 2 - u - softplus(-2u))
+        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+                    - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+
+class EnsembleMLP(nn.Module):
+    """E independent MLPs evaluated with batched matmuls: (B, in) -> (E, B)."""
+
+    def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        sizes = [in_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i in range(len(sizes) - 1):
+            w = torch.empty(ensemble, sizes[i], sizes[i + 1])
+            for e in range(ensemble):  # nn.Linear's default init, per member
+                layer = nn.Linear(sizes[i], sizes[i + 1])
+                if i == len(sizes) - 2:
+                    nn.init.orthogonal_(layer.weight, gain=0.01)
+                    nn.init.zeros_(layer.bias)
+                w[e] = layer.weight.detach().T
+                if e == 0:
+                    b = torch.empty(ensemble, 1, sizes[i + 1])
+                b[e, 0] = layer.bias.detach()
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """``frozen``: use detached weights (gradients flow to ``x`` only, as the actor loss needs)."""
+        h = x.unsqueeze(0).expand(len(self.weights[0]), -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if frozen:
+                w, b = w.detach(), b.detach()
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = torch.relu(h)
+        return h.squeeze(-1)
+
+    def member_grad_norms(self) -> torch.Tensor:
+        """(E,) gradient norm of each member."""
+        squares = [p.grad.pow(2).flatten(1).sum(1) for p in self.parameters() if p.grad is not None]
+        return torch.stack(squares).sum(0).sqrt()
+
+    def clip_member_grads(self, max_norm: float) -> torch.Tensor:
+        """Clip each member's gradient to ``max_norm`` (as separate critics would be); no host sync."""
+        norms = self.member_grad_norms()
+        scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+        for p in self.parameters():
+            if p.grad is not None:
+                p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
+        return norms
+
+
+class SACAgent(nn.Module):
+    """Actor, critic ensemble, targets, entropy coefficient and their optimisers."""
+
+    def __init__(self, cfg: SACConfig, actor_in: int, actor_out: int, critic_obs: int, critic_act: int,
+                 device: torch.device | str = "cpu"):
+        super().__init__()
+        self.cfg = cfg
+        self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
+        self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden)
+        self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_entropy_coef = nn.Parameter(torch.tensor(math.log(cfg.init_entropy_coef)))
+        self.target_entropy = float(-actor_out if cfg.target_entropy is None else cfg.target_entropy)
+        self.to(device)
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=cfg.critic_lr)
+
+    @property
+    def entropy_coef(self) -> torch.Tensor:
+        return self.log_entropy_coef.detach().exp()
+
+    def q(self, obs: torch.Tensor, action: torch.Tensor, target: bool = False, frozen: bool = False) -> torch.Tensor:
+        net = self.critic_target if target else self.critic
+        return net(torch.cat([obs, action], -1), frozen=frozen)
+
+    def update(self, batch: dict[str, torch.Tensor], method, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """One SAC update on ``batch``; the method supplies inputs, the critic action map and
+        optional loss overrides. Returns detached loss tensors (no host sync)."""
+        cfg = self.cfg
+        beta = self.entropy_coef
+        with torch.no_grad():
+            target = method.td_target(self, batch, beta, generator)
+        q_data = self.q(batch["obs"], method.critic_action(batch["actor_out"], batch, next_state=False))
+        critic_loss = F.mse_loss(q_data, target.expand_as(q_data), reduction="none").mean(1).sum()
+        critic_loss = critic_loss + method.critic_loss_extra(self, batch, generator)
+        self.critic_optim.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_grad = self.critic.clip_member_grads(cfg.max_grad_norm)
+        self.critic_optim.step()
+
+        actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator)
+        q_pi = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True).min(0).values
+        actor_loss = method.actor_loss(self, batch, (beta * log_prob - q_pi).mean(), log_prob)
+        self.actor_optim.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm, foreach=True)
+        self.actor_optim.step()
+
+        if cfg.autotune:
+            entropy_loss = -(self.log_entropy_coef * (log_prob.detach() + self.target_entropy)).mean()
+            self.entropy_optim.zero_grad(set_to_none=True)
+            entropy_loss.backward()
+            self.entropy_optim.step()
+        else:
+            entropy_loss = torch.zeros(())
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "entropy_loss": entropy_loss.detach(), "entropy_coef": beta, "q_mean": q_data.detach().mean(),
+                "log_prob": log_prob.detach().mean(), "critic_grad_norm": critic_grad.max(),
+                "actor_grad_norm": actor_grad.detach()}
+
+    def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
+                   generator: torch.Generator, entropy_backup: bool = True) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')); one gamma per
+        decision, so per chunk for chunked bases (as the official code)."""
+        next_out, next_log_prob = self.actor(method.actor_input(batch["next_obs"], batch, next_state=True), generator)
+        q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True).min(0).values
+        if entropy_backup:
+            q_next = q_next - beta * next_log_prob
+        return batch["reward"] + self.cfg.gamma * (1 - batch["terminated"]) * q_next
