@@ -114,6 +114,11 @@ class Engine:
         self.obs: torch.Tensor | None = None
         self._since_log = self._fresh_log_window()
 
+    def close(self) -> None:
+        self.env.close()
+        if self.eval_env is not self.env:
+            self.eval_env.close()
+
     # ---- the loop -------------------------------------------------------------------------------
     def run(self) -> dict:
         if self.cfg.threads:
@@ -135,9 +140,9 @@ class Engine:
                 self._log_row()
                 self.next_log += self.cfg.log_every
             if self.env_steps >= self.next_checkpoint and self.env_steps < self.cfg.total_steps:
+                self.next_checkpoint += self.cfg.checkpoint_every  # before saving: the resumed run must not cut again
                 self._cut_episodes()
                 self.checkpoint()
-                self.next_checkpoint += self.cfg.checkpoint_every
         self.checkpoint()
         return self.summary()
 

@@ -159,46 +159,54 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
                 started=time.strftime("%Y-%m-%dT%H:%M:%S"), error=None)
     atomic_write(info_path, json.dumps(info, indent=2))
 
-    from tasks.envs import make_vec_env
-
-    torch.manual_seed(seed)
-    ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
-                        make_base=make_base, base_arch=config.base, chunk=chunk, seed=seed,
-                        generator=torch.Generator().manual_seed(seed + 2))
-    status, error = "failed", None
-    train_env = make_vec_env(spec, config.engine.num_envs, seed) if cls.learns else None
-    eval_env = make_vec_env(spec, config.engine.eval_envs, seed + 1)
+    status, error, summary, engine = "failed", None, {}, None
     try:
-        method_obj = cls(config.method, ctx)
-        info["method_resolved"] = getattr(method_obj, "resolved", dict)()
-        engine = Engine(config.engine, config.sac, method_obj, train_env or eval_env, eval_env, run_dir, seed,
-                        progress=progress, label=f"{config.task} {config.method_name} seed={seed}")
+        engine = build_engine(config, run_dir, make_base, chunk, progress)
+        info["method_resolved"] = getattr(engine.method, "resolved", dict)()
         summary = engine.run()
         status = "done"
     except Diverged as exc:
-        error, summary = str(exc), {}
+        error = str(exc)
     except KeyboardInterrupt:
-        status, error, summary = "interrupted", "interrupted", {}
+        status, error = "interrupted", "interrupted"
         raise
     except Exception as exc:
-        error, summary = f"{type(exc).__name__}: {exc}", {}
+        error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
         info.update(status=status, error=error, finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
         if summary:
             info["summary"] = summary
         atomic_write(info_path, json.dumps(info, indent=2))
-        for env in (train_env, eval_env):
-            if env is not None:
-                env.close()
+        if engine is not None:
+            engine.close()
     if status == "done":
         atomic_write(run_dir / "DONE", time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
     return {**summary, "run_dir": str(run_dir), "status": status, "error": error}
 
 
-def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
-    from methods.base.frozen import FrozenPolicy, load_model
+def build_engine(config: RunConfig, run_dir: Path, make_base=None, chunk: int = 1, progress: bool = True) -> Engine:
+    """The engine for ``config``, with its envs and method built (seeded from the config)."""
+    from tasks.envs import make_vec_env
 
+    spec, cls = get_task(config.task), get_method(config.method_name)
+    torch.manual_seed(config.seed)
+    ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
+                        make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
+                        generator=torch.Generator().manual_seed(config.seed + 2))
+    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1)
+    train_env = make_vec_env(spec, config.engine.num_envs, config.seed) if cls.learns else eval_env
+    try:
+        method = cls(config.method, ctx)
+        return Engine(config.engine, config.sac, method, train_env, eval_env, run_dir, config.seed,
+                      progress=progress, label=f"{config.task} {config.method_name} seed={config.seed}")
+    except BaseException:
+        for env in {id(train_env): train_env, id(eval_env): eval_env}.values():
+            env.close()
+        raise
+
+
+def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
     if checkpoint is None:
         from methods.base.train import obtain_base
 
@@ -208,9 +216,17 @@ def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
                                                "offline_episodes": result.final_episodes}
     else:
         info = {}
+    make_base, chunk, loaded = load_base(spec, config.base, checkpoint)
+    return make_base, chunk, {**loaded, **info}
+
+
+def load_base(spec, arch: str, checkpoint):
+    """(make_base(num_envs, seed), chunk, info) for a base checkpoint of ``spec``."""
+    from methods.base.frozen import FrozenPolicy, load_model
+
     model, stats, payload = load_model(checkpoint, spec.id)
-    if payload["arch"] != config.base:
-        raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {config.base}")
+    if payload["arch"] != arch:
+        raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {arch}")
     if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
         raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
                          f"the task {(spec.obs_dim, spec.act_dim)}")
@@ -218,4 +234,4 @@ def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
     def make_base(num_envs: int, seed: int) -> FrozenPolicy:
         return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=spec.id)
 
-    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"], **info}
+    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"]}

@@ -116,52 +116,31 @@ class SquashedGaussianActor(nn.Module):
 
 
 class EnsembleMLP(nn.Module):
-    """E independent MLPs evaluated with batched matmuls: (B, in) -> (E, B)."""
+    """E independent MLPs on the same input: (B, in) -> (E, B). (Separate matmuls: on CPU
+    ``bmm`` runs at half the speed of ``mm`` for these sizes.)"""
 
     def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...]):
         super().__init__()
-        sizes = [in_dim, *hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for i in range(len(sizes) - 1):
-            w = torch.empty(ensemble, sizes[i], sizes[i + 1])
-            for e in range(ensemble):  # nn.Linear's default init, per member
-                layer = nn.Linear(sizes[i], sizes[i + 1])
-                if i == len(sizes) - 2:
-                    nn.init.orthogonal_(layer.weight, gain=0.01)
-                    nn.init.zeros_(layer.bias)
-                w[e] = layer.weight.detach().T
-                if e == 0:
-                    b = torch.empty(ensemble, 1, sizes[i + 1])
-                b[e, 0] = layer.bias.detach()
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+        self.members = nn.ModuleList(_mlp([in_dim, *hidden, 1]) for _ in range(ensemble))
+        for member in self.members:  # small last layer, as the official code
+            nn.init.orthogonal_(member[-1].weight, gain=0.01)
+            nn.init.zeros_(member[-1].bias)
 
     def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         """``frozen``: use detached weights (gradients flow to ``x`` only, as the actor loss needs)."""
-        h = x.unsqueeze(0).expand(len(self.weights[0]), -1, -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if frozen:
-                w, b = w.detach(), b.detach()
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = torch.relu(h)
-        return h.squeeze(-1)
-
-    def member_grad_norms(self) -> torch.Tensor:
-        """(E,) gradient norm of each member."""
-        squares = [p.grad.pow(2).flatten(1).sum(1) for p in self.parameters() if p.grad is not None]
-        return torch.stack(squares).sum(0).sqrt()
+        if not frozen:
+            return torch.stack([member(x).squeeze(-1) for member in self.members])
+        outs = []
+        for member in self.members:
+            h = x
+            for layer in member:
+                h = F.linear(h, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(h)
+            outs.append(h.squeeze(-1))
+        return torch.stack(outs)
 
     def clip_member_grads(self, max_norm: float) -> torch.Tensor:
-        """Clip each member's gradient to ``max_norm`` (as separate critics would be); no host sync."""
-        norms = self.member_grad_norms()
-        scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-        for p in self.parameters():
-            if p.grad is not None:
-                p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
-        return norms
+        """Clip each member's gradient to ``max_norm`` (as separate critics); no host sync."""
+        return torch.stack([nn.utils.clip_grad_norm_(m.parameters(), max_norm, foreach=True) for m in self.members])
 
 
 class SACAgent(nn.Module):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from methods.method import EVAL_BASE, EXPLORE, WARMUP, ActOut, BaseDrivenMethod, register_method
+from methods.method import EXPLORE, WARMUP, ActOut, BaseDrivenMethod, register_method
 
 ACTOR_INPUTS = ("obs", "obs+base_action")
 CRITIC_INPUTS = ("sum", "concat", "res")
@@ -72,6 +72,7 @@ class PolicyDecorator(BaseDrivenMethod):
         self.alpha = alpha if cfg.bounded else 1.0
         self.eps = 0.0
         self.used_fraction = 0.0
+        self._eval_abs: list[torch.Tensor] = []
 
     def resolved(self) -> dict:
         return {"alpha": self.alpha, "H": self.H}
@@ -117,7 +118,15 @@ class PolicyDecorator(BaseDrivenMethod):
         return base + self.alpha * out if self.cfg.residual else self.alpha * out
 
     def eval_output(self, obs, base_chunk, mode):
-        return self.policy_output(obs, mode, self._actor_in(obs, base_chunk))
+        out = self.policy_output(obs, mode, self._actor_in(obs, base_chunk))
+        self._eval_abs.append(out.abs().mean())
+        return out
+
+    def on_eval(self, engine, result, step):
+        """Reports the mean |deterministic residual| (before alpha) seen in the evaluation."""
+        value = float(torch.stack(self._eval_abs).mean()) if self._eval_abs else 0.0
+        self._eval_abs = []
+        return {"residual_abs": value}
 
     def actor_input(self, obs, batch, next_state):
         return self._actor_in(obs, batch["base_next" if next_state else "base"])

@@ -1,0 +1,279 @@
+"""The online engine and its methods, on short real runs (real Adroit Door, real StackCube)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from methods.base.frozen import FrozenPolicy, save_checkpoint
+from methods.base.models import get_arch
+from methods.method import EVAL, EXPLORE, WARMUP
+from methods.online import build_engine, load_base, resolve
+from tasks.dataset import NormStats
+from tasks.registry import get_task
+
+DOOR = "adroit/Door"
+TINY = ["sac.hidden=[32,32]", "sac.batch_size=64", "sac.learning_starts=200", "sac.training_freq=16",
+        "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=600",
+        "engine.checkpoint_every=400", "engine.log_every=200", "engine.threads=1"]
+
+
+def tiny_base(tmp_path: Path, task: str = DOOR, arch: str = "mlp", seed: int = 0, **model_kwargs) -> Path:
+    """An untrained base checkpoint (identity normalisation) for ``task``."""
+    spec = get_task(task)
+    model_cls, config_cls = get_arch(arch)
+    torch.manual_seed(seed)
+    model = model_cls(spec.obs_dim, spec.act_dim, config_cls(**model_kwargs))
+    o, a = spec.obs_dim, spec.act_dim
+    stats = NormStats(np.zeros(o, np.float32), np.ones(o, np.float32), np.zeros(a, np.float32),
+                      np.ones(a, np.float32), -np.ones(a, np.float32), np.ones(a, np.float32))
+    return save_checkpoint(tmp_path / f"{arch}.pt", model, stats, spec.id)
+
+
+def engine_for(tmp_path, method, overrides=(), steps=1200, task=DOOR, arch="mlp", ckpt=None, **model_kwargs):
+    config = resolve(task, method, arch, seed=0, steps=steps, overrides=[*TINY, *overrides])
+    make_base, chunk = None, 1
+    if config.base:
+        make_base, chunk, _ = load_base(get_task(task), arch, ckpt or tiny_base(tmp_path, task, arch, **model_kwargs))
+    return build_engine(config, tmp_path / "run", make_base, chunk, progress=False)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_schedule_probability_follows_t_over_H(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["method.H=1000", "engine.num_envs=2"])
+    method = engine.method
+    method.agent = engine.agent
+    obs = engine.env.reset()
+    for t, expected in [(0, 0.0), (250, 0.25), (500, 0.5), (1000, 1.0), (5000, 1.0)]:
+        used = []
+        for _ in range(600):
+            method._next_base = torch.zeros(2, 28)  # the base action is irrelevant to the mask
+            out = method.act(obs, EXPLORE, t)
+            used.append((out.actor_out != 0).any(1).float())
+        assert abs(torch.cat(used).mean().item() - expected) < 0.05, t
+    engine.close()
+
+
+@pytest.mark.parametrize("critic_input", ["sum", "concat", "res"])
+def test_alpha_bounds_residuals_and_critic_sees_documented_action(tmp_path, critic_input):
+    alpha = 0.05
+    engine = engine_for(tmp_path, "policy_decorator", [f"method.alpha={alpha}", "method.H=400",
+                                                        f"method.critic_input={critic_input}"])
+    seen = []
+    q = engine.agent.q
+
+    def spy(obs, action, target=False, frozen=False):
+        seen.append(action.detach())
+        return q(obs, action, target=target, frozen=frozen)
+
+    engine.agent.q = spy
+    engine.run()
+    buf = {k: v[:len(engine.buffer)] for k, v in engine.buffer.data.items()}
+    res, base = buf["actor_out"], buf["base"]
+    assert res.abs().max() <= 1.0 and (res != 0).any()
+    # executed = base + alpha * res: the mask zeroes whole residuals, never scales them
+    obs = engine.env.reset()
+    for mode in (WARMUP, EXPLORE, EVAL):
+        out = engine.method.act(obs, mode, 10_000)
+        assert ((out.action[:, 0] - out.extras["base"]).abs() <= alpha + 1e-6).all()
+    expected = {"sum": base + alpha * res, "concat": torch.cat([res, base], -1), "res": res}[critic_input]
+    data_actions = [a for a in seen if a.shape[1] == expected.shape[1]]
+    batch = engine.buffer.sample(8, torch.Generator().manual_seed(0))
+    mapped = engine.method.critic_action(batch["actor_out"], batch, next_state=False)
+    want = {"sum": batch["base"] + alpha * batch["actor_out"],
+            "concat": torch.cat([batch["actor_out"], batch["base"]], -1), "res": batch["actor_out"]}[critic_input]
+    assert torch.allclose(mapped, want)
+    assert data_actions, "the critic was called"
+    engine.close()
+
+
+def test_masked_steps_store_zero_residual_and_base_next_is_the_collected_one(tmp_path):
+    ckpt = tiny_base(tmp_path)
+    engine = engine_for(tmp_path, "policy_decorator", ["method.H=4000"], ckpt=ckpt)
+    engine.run()
+    n = len(engine.buffer)
+    buf = {k: v[:n] for k, v in engine.buffer.data.items()}
+    zero = (buf["actor_out"] == 0).all(1)
+    assert zero.any() and (~zero).any()
+    # the MLP base sees only the current obs: its action at s' can be recomputed exactly
+    make_base, _, _ = load_base(get_task(DOOR), "mlp", ckpt)
+    fresh = make_base(n, 0)
+    assert torch.allclose(fresh.act(buf["next_obs"]), buf["base_next"], atol=1e-5)
+    fresh.reset()
+    assert torch.allclose(fresh.act(buf["obs"]), buf["base"], atol=1e-5)
+    # consecutive decisions of one env: base_next(t) is exactly the base(t+1) that acted
+    rows = buf["obs"].view(-1, 2, buf["obs"].shape[1])
+    nxt = buf["next_obs"].view_as(rows)
+    cont = (rows[1:] == nxt[:-1]).all(-1)
+    base = buf["base"].view(-1, 2, 28)
+    assert cont.float().mean() > 0.9
+    assert torch.equal(buf["base_next"].view(-1, 2, 28)[:-1][cont], base[1:][cont])
+    engine.close()
+
+
+def test_evaluation_is_deterministic_for_a_seed(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["method.H=0"])
+    engine.obs = engine.env.reset()
+    for _ in range(300):
+        engine._decision()
+    first, second = engine.evaluate(EVAL, 3), engine.evaluate(EVAL, 3)
+    assert [e.as_dict() for e in first.episodes] == [e.as_dict() for e in second.episodes]
+    engine.close()
+
+
+def _comparable(run_dir):
+    evals = [{k: v for k, v in r.items() if k != "wall_time"} for r in read_csv(run_dir / "eval.csv")]
+    train = [r for r in read_csv(run_dir / "train.csv")
+             if not (r["key"] == "sps" or r["key"].endswith("_seconds"))]
+    return evals, [{k: v for k, v in r.items() if k != "wall_time"} for r in train]
+
+
+def _bench(*args):
+    return [sys.executable, "-m", "bench.cli", *args]
+
+
+def test_kill_9_and_restart_gives_the_uninterrupted_metrics(tmp_path):
+    ckpt = tiny_base(tmp_path)
+    common = ["train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt", str(ckpt),
+              "--steps", "2400", "--set", "method.H=1000", *[x for o in TINY for x in ("--set", o)], "--json"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    whole = tmp_path / "whole"
+    subprocess.run(_bench(*common, "--out", str(whole)), check=True, env=env, capture_output=True)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(_bench(*common, "--out", str(cut)), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while not (cut / "checkpoints" / "last.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.7)  # somewhere after the first checkpoint
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (cut / "DONE").exists(), "killed before it finished"
+    out = subprocess.run(_bench(*common, "--out", str(cut)), check=True, env=env, capture_output=True, text=True)
+    summary = json.loads(out.stdout)
+    assert summary["status"] == "done" and summary["env_steps"] >= 2400
+    assert json.loads((cut / "run.json").read_text())["resumes"] == 1
+    assert _comparable(cut) == _comparable(whole)
+    steps = [int(r["env_step"]) for r in read_csv(cut / "eval.csv")]
+    assert steps == [0, 600, 1200, 1800, 2400]
+    again = subprocess.run(_bench(*common, "--out", str(cut)), check=True, env=env, capture_output=True, text=True)
+    assert json.loads(again.stdout)["skipped"] is True
+
+
+def test_residual_rl_jsrl_and_base_run(tmp_path):
+    engine = engine_for(tmp_path / "r", "residual_rl")
+    assert engine.method.alpha == 1.0 and engine.method.schedule(0) == 1.0
+    engine.run()
+    engine.close()
+
+    engine = engine_for(tmp_path / "j", "jsrl", ["method.step=50"])
+    engine.run()
+    rows = read_csv(tmp_path / "j" / "run" / "eval.csv")
+    assert rows[0]["policy"] == "base" and rows[1]["policy"] == "learned"
+    assert int(rows[0]["jsrl_h"]) == 300  # no successful base episode: h0 is the horizon
+    assert "jsrl_combined_success" in rows[1]
+    # guided decisions execute the base's action
+    m = engine.method
+    m.t[:] = 0
+    obs = engine.env.reset()
+    m.base.reset()
+    out = m.act(obs, EXPLORE, 0)
+    probe = FrozenPolicy(m.base.model, m.base.norm.stats, 2)
+    assert torch.allclose(out.action[:, 0], probe.act(obs), atol=1e-6)
+    engine.close()
+
+    engine = engine_for(tmp_path / "b", "base")
+    summary = engine.run()
+    rows = read_csv(tmp_path / "b" / "run" / "eval.csv")
+    assert [int(r["env_step"]) for r in rows] == [0, 600, 1200]
+    assert len({r["success_once"] for r in rows}) == 1 and summary["updates"] == 0
+    engine.close()
+
+
+def test_chunked_base_on_stackcube(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["method.H=100", "sac.learning_starts=40"], steps=240,
+                        task="maniskill/StackCube", arch="diffusion", down_dims=(8, 16), step_embed=8, groups=4)
+    assert engine.method.chunk == 4 and engine.method.actor_out_dim == 16
+    summary = engine.run()
+    assert summary["env_steps"] >= 240
+    assert engine.decisions * 4 >= engine.env_steps > engine.decisions  # env steps count simulator steps
+    assert engine.buffer.data["base_next"].shape[1] == 16
+    engine.close()
+
+
+def test_divergence_stops_the_run_as_failed(tmp_path):
+    plugin = tmp_path / "nan_method.py"
+    plugin.write_text(
+        "from methods.method import register_method\n"
+        "from methods.plugins.sac import SAC\n"
+        "@register_method\n"
+        "class Exploding(SAC):\n"
+        "    name = 'test_exploding'\n"
+        "    def critic_loss_extra(self, agent, batch, generator):\n"
+        "        return float('nan')\n")
+    out = subprocess.run(_bench("train", DOOR, "--method", "test_exploding", "--plugin", str(plugin),
+                                "--steps", "600", *[x for o in TINY for x in ("--set", o)],
+                                "--out", str(tmp_path / "run"), "--json"), capture_output=True, text=True)
+    assert out.returncode == 1
+    summary = json.loads(out.stdout)
+    assert summary["status"] == "failed" and "non-finite loss" in summary["error"]
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["status"] == "failed" and "non-finite" in info["error"]
+    assert not (tmp_path / "run" / "DONE").exists()
+
+
+def test_a_plugin_file_registers_a_method_that_runs(tmp_path):
+    plugin = tmp_path / "my_method.py"
+    plugin.write_text(
+        "from dataclasses import dataclass\n"
+        "from methods.method import register_method\n"
+        "from methods.plugins.policy_decorator import PolicyDecorator, DecoratorConfig\n"
+        "@register_method\n"
+        "class Halved(PolicyDecorator):\n"
+        "    name = 'test_halved'\n"
+        "    def __init__(self, cfg, ctx):\n"
+        "        super().__init__(cfg, ctx)\n"
+        "        self.alpha = self.alpha / 2\n")
+    ckpt = tiny_base(tmp_path)
+    out = subprocess.run(_bench("train", DOOR, "--method", "test_halved", "--plugin", str(plugin), "--base", "mlp",
+                                "--base-ckpt", str(ckpt), "--steps", "600", *[x for o in TINY for x in ("--set", o)],
+                                "--out", str(tmp_path / "run"), "--json"), capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["status"] == "done" and summary["env_steps"] >= 600
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["method_resolved"]["alpha"] == 0.15  # Door's paper alpha 0.3, halved
+    assert info["provenance"]["packages"]["torch"] and "git_commit" in info["provenance"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--set", "method.alpha=0"], "alpha must be > 0"),
+    (["--set", "method.H=-5"], "H must be >= 0"),
+    (["--set", "method.alpah=0.1"], "did you mean 'method.alpha'"),
+    (["--set", "sac.batch_size=big"], "expected int"),
+    (["--method", "policy_decoratr"], "did you mean 'policy_decorator'"),
+    (["--base", "gpt"], "unknown base 'gpt'"),
+])
+def test_bad_input_fails_in_one_line_before_any_work(tmp_path, bad, message):
+    args = ["train", DOOR, "--method", "policy_decorator", "--out", str(tmp_path / "run")]
+    if bad[0] == "--method":
+        args[3] = bad[1]
+        bad = []
+    out = subprocess.run(_bench(*args, *bad), capture_output=True, text=True)
+    assert out.returncode == 2
+    assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert not (tmp_path / "run").exists()
