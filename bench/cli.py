@@ -29,6 +29,8 @@ def _emit_json(obj: dict) -> None:
 
 
 def cmd_list(args) -> int:
+    if args.what == "methods":
+        return _list_methods(args)
     from tasks.registry import list_tasks
 
     rows = []
@@ -50,6 +52,24 @@ def cmd_list(args) -> int:
     widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(header)]
     for row in [header, *table]:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
+    return 0
+
+
+def _list_methods(args) -> int:
+    from methods.method import list_methods
+
+    for path in args.plugin:
+        from methods.method import load_plugin
+
+        load_plugin(path)
+    rows = [{"name": m.name, "uses_base": m.uses_base, "learns": m.learns, "description": m.description,
+             "module": m.__module__} for m in list_methods()]
+    if args.json:
+        _emit_json({"methods": rows})
+        return 0
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        print(f"{r['name'].ljust(width)}  {r['description']}")
     return 0
 
 
@@ -102,9 +122,18 @@ def cmd_quickstart(args) -> int:
     trained, _ = obtain_base("maniskill/StackCube", "bet", "quick", QUICKSTART_BASE, num_demos=args.num)
     print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
           f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
-    return 0
+    print("\n== Policy Decorator refining it online for a few thousand steps (`bench train` runs real ones) ==")
+    from methods.online import train_online
+
+    run = train_online("maniskill/StackCube", "policy_decorator", "bet", steps=1500, overrides=QUICKSTART_ONLINE,
+                       out="results/quickstart/policy_decorator", base_checkpoint=trained.checkpoint, force=True)
+    print(f"success {run['base_success']:.0%} at step 0 -> {run['final_success']:.0%} after {run['env_steps']} "
+          f"env steps ({run['env_steps_per_s']} env-steps/s); run directory {run['run_dir']}")
+    return 0 if run["status"] == "done" else 1
 
 
+QUICKSTART_ONLINE = ["sac.learning_starts=500", "sac.batch_size=128", "engine.eval_every=750",
+                     "engine.eval_episodes=4", "engine.checkpoint_every=750", "engine.log_every=250"]
 QUICKSTART_BASE = ["optim.steps=300", "optim.batch_size=64", "eval.every=300", "eval.episodes=10",
                    "eval.final_episodes=10"]
 
@@ -157,8 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
 
-    p = sub.add_parser("list", help="list registered things (tasks)")
-    p.add_argument("what", choices=["tasks"])
+    p = sub.add_parser("list", help="list registered things (tasks, methods)")
+    p.add_argument("what", choices=["tasks", "methods"])
+    p.add_argument("--plugin", action="append", default=[], metavar="FILE.py", help="import a file that registers methods")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_list)
 

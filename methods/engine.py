@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from methods.evaluation import EvalResult, evaluate
-from methods.method import CURRICULUM, EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
+from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
 from methods.replay import ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
@@ -266,8 +266,7 @@ class Engine:
     # ---- metrics ------------------------------------------------------------------------------
     def _fresh_log_window(self) -> dict:
         return {"success": [], "return": [], "length": [], "losses": {}, "updates": 0,
-                "since": time.perf_counter(), "env_steps": getattr(self, "env_steps", 0),
-                "seconds": dict(getattr(self, "seconds", {}))}
+                "env_steps": self.env_steps, "seconds": dict(self.seconds)}
 
     def _wall(self) -> float:
         return time.perf_counter() - self._wall_start
@@ -338,7 +337,7 @@ class Engine:
             "env": self.env.state_dict(), "obs": self.obs,
             "buffer": self.buffer.state_dict() if self.buffer is not None and self.cfg.save_buffer else None,
             "eval_rows": self.eval_rows, "train_rows": self.train_rows,
-            "log_window": {k: v for k, v in self._since_log.items() if k not in ("since",)},
+            "log_window": self._since_log,
         }
         self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.ckpt_path.with_name(self.ckpt_path.name + ".tmp")
@@ -371,7 +370,7 @@ class Engine:
             self.buffer.load_state_dict(state["buffer"])
         self.eval_rows, self.train_rows = state["eval_rows"], state["train_rows"]
         window = state["log_window"]
-        self._since_log = {**window, "since": time.perf_counter()}
+        self._since_log = dict(window)
         # The checkpoint was taken right after every env began a new episode: begin them again.
         self.obs = self.env.reset_envs(list(range(self.env.num_envs)), self.env.current_seeds)
         if state["obs"] is not None and not torch.allclose(self.obs, state["obs"], atol=1e-5):
@@ -386,5 +385,3 @@ def atomic_write(path: Path, text: str) -> None:
     tmp.write_text(text)
     os.replace(tmp, path)
 
-
-__all__ = ["Engine", "EngineConfig", "Diverged", "atomic_write", "CURRICULUM", "EVAL", "EVAL_BASE"]

@@ -73,31 +73,34 @@ def test_alpha_bounds_residuals_and_critic_sees_documented_action(tmp_path, crit
     alpha = 0.05
     engine = engine_for(tmp_path, "policy_decorator", [f"method.alpha={alpha}", "method.H=400",
                                                         f"method.critic_input={critic_input}"])
-    seen = []
-    q = engine.agent.q
+    seen, mapped_out = [], []
+    q, critic_action = engine.agent.q, engine.method.critic_action
 
-    def spy(obs, action, target=False, frozen=False):
-        seen.append(action.detach())
+    def spy_q(obs, action, target=False, frozen=False):
+        seen.append(action)
         return q(obs, action, target=target, frozen=frozen)
 
-    engine.agent.q = spy
+    def spy_map(actor_out, batch, next_state):
+        out = critic_action(actor_out, batch, next_state)
+        mapped_out.append(out)
+        return out
+
+    engine.agent.q, engine.method.critic_action = spy_q, spy_map
     engine.run()
     buf = {k: v[:len(engine.buffer)] for k, v in engine.buffer.data.items()}
-    res, base = buf["actor_out"], buf["base"]
+    res = buf["actor_out"]
     assert res.abs().max() <= 1.0 and (res != 0).any()
     # executed = base + alpha * res: the mask zeroes whole residuals, never scales them
     obs = engine.env.reset()
     for mode in (WARMUP, EXPLORE, EVAL):
         out = engine.method.act(obs, mode, 10_000)
         assert ((out.action[:, 0] - out.extras["base"]).abs() <= alpha + 1e-6).all()
-    expected = {"sum": base + alpha * res, "concat": torch.cat([res, base], -1), "res": res}[critic_input]
-    data_actions = [a for a in seen if a.shape[1] == expected.shape[1]]
     batch = engine.buffer.sample(8, torch.Generator().manual_seed(0))
-    mapped = engine.method.critic_action(batch["actor_out"], batch, next_state=False)
+    mapped = critic_action(batch["actor_out"], batch, next_state=False)
     want = {"sum": batch["base"] + alpha * batch["actor_out"],
             "concat": torch.cat([batch["actor_out"], batch["base"]], -1), "res": batch["actor_out"]}[critic_input]
+    assert seen and all(any(a is m for m in mapped_out) for a in seen), "every critic call gets the mapped action"
     assert torch.allclose(mapped, want)
-    assert data_actions, "the critic was called"
     engine.close()
 
 
@@ -258,6 +261,9 @@ def test_a_plugin_file_registers_a_method_that_runs(tmp_path):
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["method_resolved"]["alpha"] == 0.15  # Door's paper alpha 0.3, halved
     assert info["provenance"]["packages"]["torch"] and "git_commit" in info["provenance"]
+    listed = subprocess.run(_bench("list", "methods", "--plugin", str(plugin), "--json"), capture_output=True, text=True)
+    names = [m["name"] for m in json.loads(listed.stdout)["methods"]]
+    assert {"test_halved", "policy_decorator", "residual_rl", "jsrl", "base", "sac"} <= set(names)
 
 
 @pytest.mark.parametrize("bad, message", [
