@@ -64,7 +64,7 @@ class EngineConfig:
     total_steps: int = 100_000
     num_envs: int = 4
     eval_every: int = 10_000
-    eval_episodes: int = 20
+    eval_episodes: int = 50
     eval_envs: int = 4
     checkpoint_every: int = 10_000
     log_every: int = 2_000

@@ -60,7 +60,16 @@ def default_engine(profile: str, chunked: bool) -> EngineConfig:
     if profile == "paper":  # official code notes 1.7: 3M (BeT) / 4M (DP) steps, 16 envs, 50 x 50k evals
         return EngineConfig(total_steps=4_000_000 if chunked else 3_000_000, num_envs=16, eval_every=50_000,
                             eval_episodes=50, eval_envs=5, checkpoint_every=100_000, log_every=20_000)
-    return EngineConfig()  # quick: 100k steps, 4 envs, 20 episodes every 10k
+    return EngineConfig()  # quick: 100k steps, 4 envs, 50 episodes every 10k
+
+
+def default_sac(profile: str) -> SACConfig:
+    if profile == "paper":
+        return SACConfig()
+    # quick: batch 256 for CPU cost; entropy coefficient from 0.01, because its Adam step moves
+    # log(coef) by ~lr per update: over the ~10^4 updates of a CPU run a start at 1.0 stays near
+    # 1.0 and the entropy bonus swamps the {-1, 0} rewards (measured on Door: mean Q +552).
+    return SACConfig(batch_size=256, init_entropy_coef=0.01)
 
 
 def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
@@ -81,7 +90,7 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
             raise BenchError(f"--steps must be >= 1, got {steps}")
         engine = dataclasses.replace(engine, total_steps=steps)
     config = RunConfig(task=spec.id, method_name=method, base=base, base_profile=profile, seed=seed,
-                       engine=engine, method=cls.Config())
+                       engine=engine, sac=default_sac(profile), method=cls.Config())
     config = apply_overrides(config, overrides or [])
     for fixed in ("task", "method_name", "base", "seed"):
         if getattr(config, fixed) != {"task": spec.id, "method_name": method, "base": base, "seed": seed}[fixed]:
