@@ -182,6 +182,115 @@ def cmd_train(args) -> int:
     return 0 if summary["status"] == "done" else 1
 
 
+def cmd_run(args) -> int:
+    from pathlib import Path
+
+    from bench.executors import LocalPool, SlurmOptions, submit_slurm
+    from bench.sweep import expand
+    from methods.engine import atomic_write
+
+    demos = {}
+    for item in args.demos:
+        task, sep, path = item.rpartition("=")
+        demos[task if sep else "*"] = path
+    specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
+                            ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
+                            plugins=args.plugin)
+    out = Path(args.out)
+    for task, reason in skipped:
+        print(f"skipped {task}: {reason}", file=sys.stderr)
+    print(f"sweep {out}: {len(specs)} runs", file=sys.stderr)
+    # validate every run's config before any work (a bad --set fails here, in one line)
+    from methods.online import resolve
+
+    for spec in {(s.task, s.method, s.base): s for s in specs}.values():
+        resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "sweep.json", json.dumps({"argv": sys.argv[1:], "skipped": skipped,
+                                                  "runs": [s.train_args(out) for s in specs]}, indent=2))
+    base_ckpts = _prepare_bases(specs)
+    if args.executor == "slurm":
+        options = SlurmOptions(partition=args.partition, time_min=args.time_min, cpus=args.cpus_per_run,
+                               gpus=args.gpus, mem_gb=args.mem_gb, parallelism=args.array_parallelism,
+                               account=args.account, qos=args.qos)
+        ids = submit_slurm(specs, out, base_ckpts, options, wait=args.wait)
+        print(f"submitted {len(ids)} runs as SLURM jobs {', '.join(ids[:3])}{' ...' if len(ids) > 3 else ''}; "
+              f"`bench status {out}` shows progress", file=sys.stderr)
+        outcome = {"submitted": ids}
+        failed = 0
+    else:
+        import os
+
+        results = LocalPool(args.jobs or os.cpu_count() or 1).run(specs, out, base_ckpts)
+        failed = sum(r.status != "done" for r in results)
+        outcome = {"done": len(results) - failed, "failed": failed}
+    summary = {"out": str(out), "runs": len(specs), "skipped": [t for t, _ in skipped], **outcome}
+    if args.json:
+        _emit_json(summary)
+    else:
+        print(f"results in {out}: `bench plot {out}` and `bench table {out}`")
+    return 1 if failed else 0
+
+
+def _prepare_bases(specs) -> dict:
+    """Train (or find) each base once, before runs start, so parallel runs never train the same one."""
+    from methods.base.train import obtain_base
+
+    ckpts = {}
+    for spec in specs:
+        key = (spec.task, spec.base)
+        if spec.base and key not in ckpts:
+            print(f"base policy {spec.base} for {spec.task} ...", file=sys.stderr)
+            result, _ = obtain_base(spec.task, spec.base, spec.profile, demos_path=spec.demos)
+            ckpts[key] = str(result.checkpoint)
+    return ckpts
+
+
+def cmd_status(args) -> int:
+    from bench.results import run_table
+
+    runs = run_table(args.results)
+    if runs.empty:
+        raise BenchError(f"no runs under {args.results}")
+    counts = runs.status.value_counts().to_dict()
+    if args.json:
+        _emit_json({"counts": counts, "runs": runs.to_dict(orient="records")})
+        return 0
+    cells = runs.groupby(["task", "method", "variant"]).status.value_counts().unstack(fill_value=0)
+    print(cells.to_string())
+    print("total: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    for run in runs[runs.status == "failed"].itertuples():
+        print(f"failed: {run.run_dir}: {run.error}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from pathlib import Path
+
+    from bench.plots import make_figures
+    from bench.results import load_results
+
+    table = load_results(args.results)
+    out = Path(args.out) if args.out else Path(args.results) / "figures"
+    paths = make_figures(table, out, cache_dir=Path(args.results) / ".cache", metric=args.metric, reps=args.reps)
+    if args.json:
+        _emit_json({"figures": [str(p) for p in paths]})
+    else:
+        for path in paths:
+            if path.suffix == ".png":
+                print(path)
+    return 0
+
+
+def cmd_table(args) -> int:
+    from bench.results import load_results
+    from bench.tables import render, summary
+
+    frame = summary(load_results(args.results), metric=args.metric, threshold=args.threshold)
+    print(render(frame, args.format, args.threshold), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
@@ -238,6 +347,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="delete the run directory and start over")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("run", help="a sweep: methods x tasks x seeds (x an ablation grid)")
+    p.add_argument("--methods", required=True, help="all, or comma-separated method names")
+    p.add_argument("--tasks", required=True, help="all, a suite (maniskill, adroit) or comma-separated task ids")
+    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
+    p.add_argument("--base", default="bet", help="base architecture for methods that use one (default bet)")
+    p.add_argument("--profile", default="quick", choices=["quick", "paper"])
+    p.add_argument("--ablation", default=None, choices=["components", "alpha", "H", "actor_input", "critic_input"])
+    p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
+    p.add_argument("--demos", action="append", default=[], metavar="[TASK=]PATH",
+                   help="demonstrations for training bases (repeatable; without TASK= for every task)")
+    p.add_argument("--plugin", action="append", default=[], metavar="FILE.py")
+    p.add_argument("--executor", default="local", choices=["local", "slurm"])
+    p.add_argument("--jobs", type=int, default=None, help="local: runs at once (default: one per core)")
+    p.add_argument("--out", default="results/sweep", help="sweep directory (default results/sweep)")
+    p.add_argument("--partition", default=None, help="slurm partition")
+    p.add_argument("--time-min", type=int, default=60, help="slurm time limit per job, minutes (requeued on timeout)")
+    p.add_argument("--cpus-per-run", type=int, default=2)
+    p.add_argument("--gpus", type=int, default=0)
+    p.add_argument("--mem-gb", type=int, default=8)
+    p.add_argument("--array-parallelism", type=int, default=64)
+    p.add_argument("--account", default=None)
+    p.add_argument("--qos", default=None)
+    p.add_argument("--wait", action="store_true", help="slurm: block until the jobs finish")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="runs of a sweep: pending / running / done / failed")
+    p.add_argument("results", help="a sweep directory, e.g. results/sweep")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("plot", help="figures of a sweep (PNG and PDF)")
+    p.add_argument("results")
+    p.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
+    p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("table", help="summary table of a sweep")
+    p.add_argument("results")
+    p.add_argument("--format", default="markdown", choices=["markdown", "latex", "csv", "json"])
+    p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
+    p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
+    p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")
     p.add_argument("--num", type=int, default=10, help="StackCube demos to generate (default 10)")

@@ -1,0 +1,198 @@
+"""Where a sweep's runs execute: a bounded local pool, or SLURM job arrays through submitit.
+
+Every run is one ``bench train`` with its own directory; ``bench train`` itself skips a done run
+and resumes a partial one, so executing a sweep again (after a crash, a kill -9, a requeue) only
+does the missing work. Nothing two runs share is written while they run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.sweep import RunSpec
+from tasks.errors import BenchError
+
+
+def run_state(run_dir: Path) -> tuple[str, str | None]:
+    """(pending | running | done | failed | interrupted, error) from a run directory."""
+    if (run_dir / "DONE").exists():
+        return "done", None
+    info_path = run_dir / "run.json"
+    if not info_path.exists():
+        return "pending", None
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return "pending", None
+    return info.get("status", "pending"), info.get("error")
+
+
+def _threads_per_job(jobs: int) -> int:
+    return max(1, (os.cpu_count() or 1) // jobs)
+
+
+def _train_command(spec: RunSpec, out: Path, base_ckpt: str | None) -> list[str]:
+    args = spec.train_args(out) + (["--base-ckpt", base_ckpt] if base_ckpt else [])
+    return [sys.executable, "-m", "bench.cli", *args]
+
+
+@dataclass
+class Outcome:
+    spec: RunSpec
+    status: str
+    error: str | None
+    seconds: float
+
+
+class LocalPool:
+    """At most ``jobs`` runs at once, each a subprocess with ``cores // jobs`` torch threads.
+
+    (submitit's LocalExecutor starts every job at once, which is why this exists.)
+    """
+
+    def __init__(self, jobs: int, threads: int | None = None, progress: bool | None = None):
+        if jobs < 1:
+            raise BenchError(f"--jobs must be >= 1, got {jobs}")
+        self.jobs = jobs
+        self.threads = threads or _threads_per_job(jobs)
+        self.progress = sys.stderr.isatty() if progress is None else progress
+
+    def run(self, specs: list[RunSpec], out: Path, base_ckpts: dict[tuple[str, str], str]) -> list[Outcome]:
+        todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done"]
+        outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo]
+        running: dict[subprocess.Popen, tuple[RunSpec, float]] = {}
+        env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads))
+        start = time.perf_counter()
+        total = len(specs)
+        self._report(outcomes, running, total, start, final=False)
+        try:
+            while todo or running:
+                while todo and len(running) < self.jobs:
+                    spec = todo.pop(0)
+                    run_dir = spec.run_dir(out)
+                    run_dir.mkdir(parents=True, exist_ok=True)
+                    log = open(run_dir / "log.txt", "a")
+                    proc = subprocess.Popen(_train_command(spec, out, base_ckpts.get((spec.task, spec.base))),
+                                            stdout=subprocess.DEVNULL, stderr=log, env=env)
+                    log.close()
+                    running[proc] = (spec, time.perf_counter())
+                time.sleep(0.2)
+                for proc in [p for p in running if p.poll() is not None]:
+                    spec, began = running.pop(proc)
+                    status, error = run_state(spec.run_dir(out))
+                    if proc.returncode != 0 and status in ("done", "running", "pending"):
+                        status, error = "failed", error or _last_line(spec.run_dir(out) / "log.txt")
+                    outcomes.append(Outcome(spec, status, error, time.perf_counter() - began))
+                    self._report(outcomes, running, total, start, final=False, finished=outcomes[-1])
+        except KeyboardInterrupt:
+            for proc in running:
+                proc.terminate()
+            raise
+        self._report(outcomes, running, total, start, final=True)
+        return outcomes
+
+    def _report(self, outcomes, running, total, start, final, finished: Outcome | None = None) -> None:
+        done = sum(o.status == "done" for o in outcomes)
+        failed = sum(o.status != "done" for o in outcomes)
+        timed = [o.seconds for o in outcomes if o.seconds > 0]
+        remaining = total - len(outcomes) - len(running)
+        eta = ""
+        if timed and (remaining or running):
+            seconds = sum(timed) / len(timed) * (remaining + len(running)) / self.jobs
+            eta = f", ETA {seconds / 60:.0f} min"
+        line = f"[sweep] {done}/{total} done, {len(running)} running, {failed} failed{eta}"
+        if self.progress:
+            print("\r" + line.ljust(72), end="\n" if final else "", file=sys.stderr, flush=True)
+        elif finished is not None or final:
+            what = f": {finished.spec.label} {finished.status}" if finished else ""
+            if finished is not None and finished.error:
+                what += f" ({finished.error})"
+            print(line + what, file=sys.stderr, flush=True)
+
+
+def _last_line(path: Path) -> str | None:
+    try:
+        lines = [line for line in path.read_text().splitlines() if line.strip()]
+    except OSError:
+        return None
+    return lines[-1][-300:] if lines else None
+
+
+# ---- SLURM ------------------------------------------------------------------------------------
+
+class TrainJob:
+    """One run as a submitit job; on timeout or preemption it is requeued and resumes."""
+
+    def __init__(self, spec: RunSpec, out: str, base_ckpt: str | None):
+        self.spec, self.out, self.base_ckpt = spec, out, base_ckpt
+
+    def __call__(self) -> dict:
+        command = _train_command(self.spec, Path(self.out), self.base_ckpt)
+        proc = subprocess.run(command, capture_output=True, text=True)
+        status, error = run_state(self.spec.run_dir(self.out))
+        if proc.returncode != 0 and status != "done":
+            raise RuntimeError(error or proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed")
+        return {"run_dir": str(self.spec.run_dir(self.out)), "status": status}
+
+    def checkpoint(self, *args, **kwargs):
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(TrainJob(self.spec, self.out, self.base_ckpt))
+
+
+@dataclass
+class SlurmOptions:
+    partition: str | None = None
+    time_min: int = 60
+    cpus: int = 2
+    gpus: int = 0
+    mem_gb: int = 8
+    parallelism: int = 64
+    account: str | None = None
+    qos: str | None = None
+    max_requeues: int = 3
+
+
+def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: SlurmOptions,
+                 wait: bool = False) -> list[str]:
+    """Submit the runs not yet done as one job array; returns the job ids (waits if asked)."""
+    import submitit
+
+    todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done"]
+    if not todo:
+        return []
+    executor = submitit.AutoExecutor(folder=str(out / ".submitit" / "%j"), cluster="slurm",
+                                     slurm_max_num_timeout=options.max_requeues)
+    params = dict(name=f"bench-{out.name}", timeout_min=int(options.time_min), cpus_per_task=options.cpus,
+                  mem_gb=options.mem_gb, slurm_array_parallelism=options.parallelism,
+                  slurm_setup=[f"export OMP_NUM_THREADS={options.cpus}"])
+    if options.gpus:
+        params["gpus_per_node"] = options.gpus
+    if options.partition:
+        params["slurm_partition"] = options.partition
+    if options.account:
+        params["slurm_account"] = options.account
+    if options.qos:
+        params["slurm_qos"] = options.qos
+    executor.update_parameters(**params)
+    jobs = executor.submit_array([TrainJob(s, str(out), base_ckpts.get((s.task, s.base))) for s in todo])
+    ids = [job.job_id for job in jobs]
+    manifest = out / "slurm_jobs.json"
+    previous = json.loads(manifest.read_text()) if manifest.exists() else []
+    from methods.engine import atomic_write
+
+    atomic_write(manifest, json.dumps(previous + [{"job_id": j.job_id, "run_dir": str(s.run_dir(out))}
+                                                  for j, s in zip(jobs, todo)], indent=2))
+    if wait:
+        for job in jobs:
+            try:
+                job.result()
+            except Exception as error:  # the run's own status says what happened
+                print(f"bench: job {job.job_id} failed: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
+    return ids

@@ -1,0 +1,183 @@
+"""Figures of a sweep in the paper's style, each written as PNG and PDF.
+
+- ``curves``: success vs env steps per task (one panel each, one legend), mean +- std over
+  seeds, the base's step-0 success dashed;
+- ``final``: final success per task and method, bars with every seed as a dot;
+- ``ablation``: final success per variant, for methods run with several variants;
+- ``aggregate``, ``iqm_curve``, ``profile``, ``improvement``: rliable aggregates over tasks
+  (IQM / mean / median / optimality gap with 95% CIs, IQM vs steps, performance profile,
+  probability that Policy Decorator improves on each other method).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from bench import aggregate  # noqa: E402
+
+REFERENCE = "policy_decorator"
+
+
+def _save(fig, out: Path, name: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{name}.png", out / f"{name}.pdf"]
+    for path in paths:
+        tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
+        tmp.replace(path)
+    plt.close(fig)
+    return paths
+
+
+def _label(method: str, variant: str, many_variants: bool) -> str:
+    return f"{method} ({variant})" if many_variants else method
+
+
+def _algorithms(curves: pd.DataFrame) -> list[tuple[str, str, str]]:
+    """(method, variant, label) in a stable order, Policy Decorator first."""
+    pairs = sorted(set(zip(curves.index.get_level_values("method"), curves.index.get_level_values("variant"))),
+                   key=lambda p: (p[0] != REFERENCE, p))
+    counts = pd.Series([m for m, _ in pairs]).value_counts()
+    return [(m, v, _label(m, v, counts[m] > 1)) for m, v in pairs]
+
+
+def _colors(labels: list[str]) -> dict[str, tuple]:
+    cmap = plt.get_cmap("tab10")
+    return {label: cmap(i % 10) for i, label in enumerate(labels)}
+
+
+def curves_figure(curves: pd.DataFrame, out: Path) -> list[Path]:
+    return _save(build_curves(curves), out, "curves")
+
+
+def build_curves(curves: pd.DataFrame):
+    """The success-curve figure: one panel per task (extra grid cells switched off)."""
+    tasks = sorted(curves.index.get_level_values("task").unique())
+    algos = _algorithms(curves)
+    colors = _colors([a[2] for a in algos])
+    cols = min(4, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        task_rows = curves.xs(task, level="task")
+        for method, variant, label in algos:
+            try:
+                cell = task_rows.xs((method, variant), level=["method", "variant"]).dropna(axis=1, how="all")
+            except KeyError:
+                continue
+            steps = np.asarray(cell.columns, dtype=float)
+            mean, std = cell.mean().to_numpy(), cell.std(ddof=0).to_numpy()
+            ax.plot(steps, mean, color=colors[label], label=label, lw=1.8)
+            ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.18, lw=0)
+        base = task_rows.iloc[:, 0].mean()
+        ax.axhline(base, ls="--", color="0.35", lw=1.2, label="base policy (step 0)")
+        ax.set_title(task, fontsize=11)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("success rate")
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False,
+               bbox_to_anchor=(0.5, -0.02 - 0.04 * math.ceil(len(labels) / 5)))
+    fig.tight_layout()
+    return fig
+
+
+def final_figure(curves: pd.DataFrame, out: Path, name: str = "final", by_variant: bool = False) -> list[Path]:
+    tasks = sorted(curves.index.get_level_values("task").unique())
+    algos = _algorithms(curves)
+    if by_variant:
+        algos = [(m, v, f"{m} ({v})") for m, v, _ in algos]
+    colors = _colors([a[2] for a in algos])
+    width = 0.8 / len(algos)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(tasks) * max(1, len(algos)) * 0.45 + 2), 3.6))
+    rng = np.random.default_rng(0)
+    for j, (method, variant, label) in enumerate(algos):
+        for i, task in enumerate(tasks):
+            try:
+                cell = curves.xs((task, method, variant), level=["task", "method", "variant"]).dropna(axis=1, how="all")
+            except KeyError:
+                continue
+            final = cell.iloc[:, -1].to_numpy()
+            x = i - 0.4 + width * (j + 0.5)
+            ax.bar(x, final.mean(), width * 0.9, color=colors[label], alpha=0.8,
+                   yerr=final.std(), capsize=2, label=label if i == 0 else None)
+            ax.scatter(x + rng.uniform(-width * 0.25, width * 0.25, len(final)), final, s=10, color="k", zorder=3)
+    ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("final success rate")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
+    fig.tight_layout()
+    return _save(fig, out, name)
+
+
+def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000) -> list[Path]:
+    from rliable import plot_utils
+
+    final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
+    full, _, steps = aggregate.score_arrays(curves, final_only=False)
+    names = sorted(final, key=lambda n: (n.split("/")[0] != REFERENCE, n))
+    palette = _colors([label for _, _, label in _algorithms(curves)])
+    colors = {n: palette.get(n, palette.get(n.replace("/", " (") + ")", "0.5")) for n in names}
+    paths = []
+    est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
+    fig, _ = plot_utils.plot_interval_estimates(est["point"], est["ci"], metric_names=["IQM", "Mean", "Median",
+                                                "Optimality gap"], algorithms=names, colors=colors,
+                                                xlabel="final success rate", subfigure_width=3.2,
+                                                row_height=0.5, xlabel_y_coordinate=-0.2 - 0.5 / len(names))
+    fig.suptitle(f"{len(tasks)} tasks, final success, 95% stratified bootstrap CIs", y=1.25, fontsize=11)
+    paths += _save(fig, out, "aggregate")
+
+    curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    plot_utils.plot_sample_efficiency_curve(np.asarray(steps, dtype=float), curve["point"], curve["ci"],
+                                            algorithms=names, colors=colors, xlabel="env steps",
+                                            ylabel="IQM success rate", ax=ax)
+    ax.legend(fontsize=8, frameon=False)
+    paths += _save(fig, out, "iqm_curve")
+
+    prof = aggregate.performance_profile(final, reps=reps, cache_dir=cache_dir)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    plot_utils.plot_performance_profiles(prof["profiles"], prof["taus"], performance_profile_cis=prof["ci"],
+                                         colors=colors, xlabel=r"final success rate $\tau$", ax=ax)
+    ax.legend(names, fontsize=8, frameon=False)
+    paths += _save(fig, out, "profile")
+
+    reference = next((n for n in names if n.split("/")[0] == REFERENCE), None)
+    if reference is not None and len(names) > 1:
+        poi = aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir)
+        fig = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
+                                                         figsize=(4.5, 0.6 + 0.5 * len(poi["point"])))
+        paths += _save(fig if hasattr(fig, "savefig") else fig.figure, out, "improvement")
+    return paths
+
+
+def make_figures(table: pd.DataFrame, out: Path, cache_dir: Path, metric: str = "success_once",
+                 reps: int = 2_000, warn=print) -> list[Path]:
+    from bench.results import align
+
+    curves = align(table, metric, warn=warn)
+    paths = curves_figure(curves, out) + final_figure(curves, out)
+    many = curves.index.to_frame(index=False).groupby("method")["variant"].nunique()
+    if (many > 1).any():
+        ablated = curves[curves.index.get_level_values("method").isin(many[many > 1].index)]
+        paths += final_figure(ablated, out, name="ablation", by_variant=True)
+    tasks = curves.index.get_level_values("task").nunique()
+    seeds = curves.groupby(level=["task", "method", "variant"]).size().min()
+    if seeds >= 2 and tasks >= 1:
+        paths += aggregate_figures(curves, out, cache_dir, reps=reps)
+    else:
+        warn("note: rliable aggregates need >= 2 seeds per cell; skipped", file=__import__("sys").stderr)
+    return paths

@@ -1,0 +1,103 @@
+"""Results: one tidy table built from run directories, for every plot, table and aggregate.
+
+``load_results(root)`` reads every run directory under ``root`` (``.../<task>/<method>/<variant>/
+seed=<k>/`` with ``run.json`` and ``eval.csv``) into rows (task, method, variant, seed, status,
+env_step, metric, value). ``align`` makes the evaluation grid of each (task, method, variant)
+cell rectangular, truncating to the steps all its seeds have and saying what it dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from tasks.errors import BenchError
+
+METRICS = ("success_once", "success_at_end", "return", "length")
+KEYS = ["task", "method", "variant", "seed"]
+
+
+def find_runs(root: str | Path) -> list[Path]:
+    root = Path(root)
+    if not root.exists():
+        raise BenchError(f"results directory not found: {root}")
+    return sorted(p.parent for p in root.rglob("run.json") if ".submitit" not in p.parts)
+
+
+def run_table(root: str | Path) -> pd.DataFrame:
+    """One row per run: identity, status, error, evaluations so far, last evaluated step."""
+    rows = []
+    for run_dir in find_runs(root):
+        try:
+            info = json.loads((run_dir / "run.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        status = "done" if (run_dir / "DONE").exists() else info.get("status", "pending")
+        evals = _read_eval(run_dir)
+        rows.append({"task": info.get("task"), "method": info.get("method"), "variant": run_dir.parent.name,
+                     "seed": info.get("seed"), "status": status, "error": info.get("error"),
+                     "evals": len(evals), "last_step": int(evals["env_step"].max()) if len(evals) else None,
+                     "run_dir": str(run_dir)})
+    return pd.DataFrame(rows, columns=["task", "method", "variant", "seed", "status", "error", "evals",
+                                       "last_step", "run_dir"])
+
+
+def _read_eval(run_dir: Path) -> pd.DataFrame:
+    path = run_dir / "eval.csv"
+    if not path.exists():
+        return pd.DataFrame(columns=["env_step"])
+    try:
+        return pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError):
+        return pd.DataFrame(columns=["env_step"])
+
+
+def load_results(root: str | Path, include_unfinished: bool = True) -> pd.DataFrame:
+    """The tidy table: one row per run x evaluation step x metric."""
+    runs = run_table(root)
+    if runs.empty:
+        raise BenchError(f"no runs under {root} (expected run directories with run.json)")
+    frames = []
+    for run in runs.itertuples():
+        if not include_unfinished and run.status != "done":
+            continue
+        evals = _read_eval(Path(run.run_dir))
+        if evals.empty:
+            continue
+        metrics = [m for m in evals.columns if m in METRICS or m.startswith("jsrl_h")]
+        long = evals.melt(id_vars=["env_step"], value_vars=metrics, var_name="metric", value_name="value")
+        long = long.assign(task=run.task, method=run.method, variant=run.variant, seed=run.seed, status=run.status)
+        frames.append(long)
+    if not frames:
+        raise BenchError(f"no evaluations yet under {root}: runs exist but none has evaluated")
+    table = pd.concat(frames, ignore_index=True)
+    table["value"] = pd.to_numeric(table["value"], errors="coerce")
+    return table[KEYS + ["status", "env_step", "metric", "value"]]
+
+
+def align(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.DataFrame:
+    """(task, method, variant, seed) x env_step, with each cell's grid truncated to the steps
+    every one of its seeds has; reports truncations and uneven seed sets."""
+    data = table[table.metric == metric]
+    if data.empty:
+        raise BenchError(f"no {metric} values in these results")
+    out = []
+    for (task, method, variant), cell in data.groupby(["task", "method", "variant"]):
+        grids = {seed: set(g.env_step) for seed, g in cell.groupby("seed")}
+        common = set.intersection(*grids.values())
+        longest = max(len(g) for g in grids.values())
+        if len(common) < longest:
+            short = sorted(seed for seed, g in grids.items() if len(g) < longest)
+            warn(f"warning: {task} {method} {variant}: truncated to the {len(common)} evaluation steps all "
+                 f"{len(grids)} seeds have (seeds {short} have fewer)", file=sys.stderr)
+        out.append(cell[cell.env_step.isin(common)])
+    aligned = pd.concat(out, ignore_index=True)
+    for task, group in aligned.groupby("task"):
+        seeds = {k: frozenset(g.seed) for k, g in group.groupby(["method", "variant"])}
+        if len(set(seeds.values())) > 1:
+            counts = ", ".join(f"{m}/{v}: {len(s)}" for (m, v), s in seeds.items())
+            warn(f"warning: {task}: methods have different seed sets ({counts})", file=sys.stderr)
+    return aligned.pivot_table(index=KEYS, columns="env_step", values="value")

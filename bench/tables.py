@@ -1,0 +1,55 @@
+"""Summary tables of a sweep: per task, method and variant, base -> final success, best, area
+under the curve and steps to reach a threshold; as markdown, LaTeX, CSV or JSON."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from bench.results import align
+
+FORMATS = ("markdown", "latex", "csv", "json")
+
+
+def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float = 0.8, warn=print) -> pd.DataFrame:
+    """One row per (task, method, variant) from the aligned curves of ``metric``."""
+    curves = align(table, metric, warn=warn)
+    rows = []
+    for (task, method, variant), cell in curves.groupby(level=["task", "method", "variant"]):
+        cell = cell.dropna(axis=1, how="all")
+        steps = np.asarray(cell.columns, dtype=float)
+        values = cell.to_numpy(dtype=float)
+        final = values[:, -1]
+        span = steps[-1] - steps[0]
+        auc = np.trapz(values, steps, axis=1) / span if span > 0 else values[:, 0]
+        reach = [steps[np.argmax(v >= threshold)] if (v >= threshold).any() else np.nan for v in values]
+        rows.append({"task": task, "method": method, "variant": variant, "seeds": len(values),
+                     "base": float(values[:, 0].mean()), "final_mean": float(final.mean()),
+                     "final_std": float(final.std()), "best": float(values.max(1).mean()),
+                     "auc": float(auc.mean()), f"steps_to_{threshold:g}": float(np.nanmedian(reach))
+                     if not np.isnan(reach).all() else None,
+                     "reached": int(np.sum(~np.isnan(reach))), "last_step": int(steps[-1])})
+    return pd.DataFrame(rows)
+
+
+def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
+    if fmt == "json":
+        return json.dumps(frame.to_dict(orient="records"), indent=2)
+    if fmt == "csv":
+        return frame.to_csv(index=False)
+    reach = f"steps_to_{threshold:g}"
+    pretty = pd.DataFrame({
+        "task": frame.task, "method": frame.method, "variant": frame.variant,
+        "base -> final": [f"{b:.2f} -> {m:.2f} ± {s:.2f}" for b, m, s in zip(frame.base, frame.final_mean, frame.final_std)],
+        "n": frame.seeds, "best": frame.best.map("{:.2f}".format), "AUC": frame.auc.map("{:.2f}".format),
+        f"steps to {threshold:g}": [f"{v:,.0f} ({r}/{n})" if v == v and v is not None else f"never (0/{n})"
+                                    for v, r, n in zip(frame[reach], frame.reached, frame.seeds)],
+    })
+    if fmt == "latex":
+        return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
+    header = "| " + " | ".join(pretty.columns) + " |"
+    sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
+    lines = ["| " + " | ".join(str(v) for v in row) + " |" for row in pretty.itertuples(index=False)]
+    return "\n".join([header, sep, *lines]) + "\n"
