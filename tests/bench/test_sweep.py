@@ -1,0 +1,181 @@
+"""Sweep expansion, the local pool, the results loader, tables, plots and rliable aggregates."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.executors import LocalPool, run_state
+from bench.results import align, load_results, run_table
+from bench.sweep import ablation_points, expand
+from bench.tables import render, summary
+from tasks.errors import BenchError
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from synthetic_results import write_run  # noqa: E402
+
+
+def test_expansion_is_the_cross_product_with_deterministic_seeds():
+    specs, skipped = expand("policy_decorator,residual_rl,base", "adroit/Door,maniskill/StackCube", 3)
+    assert len(specs) == 3 * 2 * 3 and not skipped
+    assert sorted({s.seed for s in specs}) == [0, 1, 2]
+    assert len({s.run_dir("out") for s in specs}) == len(specs)
+    again, _ = expand("policy_decorator,residual_rl,base", "adroit/Door,maniskill/StackCube", 3)
+    assert again == specs
+
+
+def test_all_tasks_lists_unavailable_ones_as_skipped():
+    specs, skipped = expand("sac", "all", 1)
+    skipped_ids = {t for t, _ in skipped}
+    assert "maniskill/PushChair" in skipped_ids and all(reason for _, reason in skipped)
+    assert "adroit/Door" in {s.task for s in specs}
+    assert not skipped_ids & {s.task for s in specs}
+    assert {s.base for s in specs} == {None} and {s.variant for s in specs} == {"nobase"}
+
+
+def test_ablation_grids():
+    components = ablation_points("components")
+    assert len(components) == 8 and len({o for _, o in components}) == 8
+    assert len(ablation_points("critic_input")) == 3 and len(ablation_points("actor_input")) == 2
+    specs, _ = expand("policy_decorator", "adroit/Door", 2, ablation="alpha")
+    assert len(specs) == 5 * 2
+    assert {s.overrides[-1] for s in specs} == {f"method.alpha={a}" for a in (0.01, 0.03, 0.1, 0.3, 0.5)}
+    with pytest.raises(BenchError, match="unknown ablation"):
+        ablation_points("gamma")
+    with pytest.raises(BenchError, match="did you mean 'jsrl'"):
+        expand("jsr", "adroit/Door", 1)
+
+
+def _fake_specs(tmp_path, n):
+    specs, _ = expand("base", "adroit/Door", n)
+    return specs
+
+
+def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
+    """The pool's bound, measured on real subprocesses that record when they run."""
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    script = tmp_path / "fake_train.py"
+    script.write_text(
+        "import sys, time, json, pathlib\n"
+        "out = pathlib.Path(sys.argv[sys.argv.index('--out') + 1]); out.mkdir(parents=True, exist_ok=True)\n"
+        f"m = pathlib.Path({str(marks)!r}) / out.parent.name; start = time.time(); time.sleep(0.6)\n"
+        "(pathlib.Path(str(m) + out.name)).write_text(f'{start} {time.time()}')\n"
+        "(out / 'run.json').write_text(json.dumps({'status': 'done'})); (out / 'DONE').write_text('')\n")
+    import bench.executors as ex
+
+    monkeypatch.setattr(ex, "_train_command", lambda spec, out, ckpt: [sys.executable, str(script), "--out",
+                                                                        str(spec.run_dir(out))])
+    specs = _fake_specs(tmp_path, 7)
+    outcomes = LocalPool(jobs=3, progress=False).run(specs, tmp_path / "sweep", {})
+    assert [o.status for o in outcomes] == ["done"] * 7
+    spans = [tuple(map(float, p.read_text().split())) for p in marks.iterdir()]
+    assert len(spans) == 7
+    for t in np.linspace(min(s for s, _ in spans), max(e for _, e in spans), 200):
+        assert sum(s <= t < e for s, e in spans) <= 3
+    # a second pass skips what is done
+    start = time.time()
+    again = LocalPool(jobs=3, progress=False).run(specs, tmp_path / "sweep", {})
+    assert all(o.seconds == 0 for o in again) and time.time() - start < 1.0
+
+
+def _synthetic(root: Path, methods=("policy_decorator", "residual_rl"), seeds=3, steps=(0, 100, 200, 300)):
+    curves = {}
+    for t, task in enumerate(["adroit/Door", "maniskill/StackCube"]):
+        for m, method in enumerate(methods):
+            for seed in range(seeds):
+                curve = np.round([0.4, 0.5 + 0.1 * m, 0.6 + 0.1 * m, 0.7 + 0.1 * m + 0.01 * seed], 3)[:len(steps)]
+                curves[(task, method, seed)] = curve
+                write_run(root / task / method / "bet" / f"seed={seed}", task, method, seed, curve, np.array(steps))
+    return curves
+
+
+def test_tables_contain_the_known_numbers(tmp_path):
+    curves = _synthetic(tmp_path)
+    frame = summary(load_results(tmp_path))
+    row = frame[(frame.task == "adroit/Door") & (frame.method == "residual_rl")].iloc[0]
+    finals = [curves[("adroit/Door", "residual_rl", s)][-1] for s in range(3)]
+    assert row.seeds == 3 and row.base == pytest.approx(0.4)
+    assert row.final_mean == pytest.approx(np.mean(finals)) and row.final_std == pytest.approx(np.std(finals))
+    assert row.best == pytest.approx(np.mean(finals))
+    expected_auc = np.mean([np.trapz(curves[("adroit/Door", "residual_rl", s)], [0, 100, 200, 300]) / 300
+                            for s in range(3)])
+    assert row.auc == pytest.approx(expected_auc)
+    assert row["steps_to_0.8"] == 300 and row.reached == 3  # every seed reaches 0.8 at the last step
+    md = render(frame, "markdown")
+    assert "0.40 -> 0.81 ± 0.01" in md and md.count("\n") == 2 + len(frame)
+    assert "\\pm" in render(frame, "latex")
+    assert json.loads(render(frame, "json"))[0]["seeds"] == 3
+    assert render(frame, "csv").splitlines()[0].startswith("task,method,variant,seeds")
+
+
+def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
+    _synthetic(tmp_path)
+    # seed 3 of one cell stopped early (a running or crashed run)
+    write_run(tmp_path / "adroit/Door/policy_decorator/bet/seed=3", "adroit/Door", "policy_decorator", 3,
+              np.array([0.4, 0.5]), np.array([0, 100]), status="running")
+    messages = []
+    curves = align(load_results(tmp_path), warn=lambda msg, **_: messages.append(msg))
+    door = curves.xs(("adroit/Door", "policy_decorator"), level=["task", "method"]).dropna(axis=1)
+    assert list(door.columns) == [0, 100] and len(door) == 4
+    assert any("truncated to the 2 evaluation steps" in m and "[3]" in m for m in messages)
+    assert any("different seed sets" in m for m in messages)
+    assert set(run_table(tmp_path).status) == {"done", "running"}
+
+
+def test_empty_or_partial_results_give_a_clear_message(tmp_path):
+    def bench(*args):
+        return subprocess.run([sys.executable, "-m", "bench.cli", *args], capture_output=True, text=True)
+
+    for command in ("plot", "table", "status"):
+        out = bench(command, str(tmp_path / "missing"))
+        assert out.returncode == 2 and "not found" in out.stderr and "Traceback" not in out.stderr
+    (tmp_path / "empty").mkdir()
+    out = bench("table", str(tmp_path / "empty"))
+    assert out.returncode == 2 and "no runs under" in out.stderr
+    run = tmp_path / "partial" / "adroit/Door" / "jsrl" / "bet" / "seed=0"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"task": "adroit/Door", "method": "jsrl", "seed": 0, "status": "running"}))
+    out = bench("plot", str(tmp_path / "partial"))
+    assert out.returncode == 2 and "none has evaluated" in out.stderr
+    assert run_state(run) == ("running", None)
+
+
+def test_plots_have_one_panel_per_task_and_are_written(tmp_path):
+    from bench.plots import build_curves, make_figures
+
+    _synthetic(tmp_path / "r", methods=("policy_decorator", "residual_rl", "jsrl"))
+    table = load_results(tmp_path / "r")
+    fig = build_curves(align(table, warn=lambda *a, **k: None))
+    assert sum(ax.axison for ax in fig.axes) == 2
+    paths = make_figures(table, tmp_path / "fig", cache_dir=tmp_path / "cache", reps=200,
+                         warn=lambda *a, **k: None)
+    names = {p.name for p in paths}
+    for stem in ("curves", "final", "aggregate", "iqm_curve", "profile", "improvement"):
+        assert {f"{stem}.png", f"{stem}.pdf"} <= names
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_rliable_intervals_are_reproducible_and_cached(tmp_path):
+    from bench import aggregate
+
+    rng = np.random.default_rng(1)
+    scores = {"a": rng.random((5, 3)), "b": rng.random((5, 3))}
+    first = aggregate.interval_estimates(scores, reps=300, cache_dir=None)
+    np.random.seed(123)  # whatever the global state, the same inputs give the same CIs
+    second = aggregate.interval_estimates(scores, reps=300, cache_dir=None)
+    for name in scores:
+        assert np.array_equal(first["ci"][name], second["ci"][name])
+        assert (first["ci"][name][1] - first["ci"][name][0] > 0).all()  # not a zero-width (swapped-axes) CI
+    cached = aggregate.interval_estimates(scores, reps=300, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("rliable_*.pkl"))) == 1
+    again = aggregate.interval_estimates(scores, reps=300, cache_dir=tmp_path)
+    assert np.array_equal(cached["ci"]["a"], again["ci"]["a"])
+    with pytest.raises(BenchError, match="must be \\(runs, tasks\\)"):
+        aggregate.interval_estimates({"a": rng.random(5)}, reps=10)
