@@ -208,7 +208,13 @@ def cmd_run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "sweep.json", json.dumps({"argv": sys.argv[1:], "skipped": skipped,
                                                   "runs": [s.train_args(out) for s in specs]}, indent=2))
-    base_ckpts = _prepare_bases(specs)
+    given = {}
+    for item in args.base_ckpt:
+        task, sep, path = item.rpartition("=")
+        if not sep:
+            raise BenchError(f"--base-ckpt expects TASK=PATH, got {item!r}")
+        given[task] = path
+    base_ckpts = _prepare_bases(specs, given)
     if args.executor == "slurm":
         options = SlurmOptions(partition=args.partition, time_min=args.time_min, cpus=args.cpus_per_run,
                                gpus=args.gpus, mem_gb=args.mem_gb, parallelism=args.array_parallelism,
@@ -232,14 +238,16 @@ def cmd_run(args) -> int:
     return 1 if failed else 0
 
 
-def _prepare_bases(specs) -> dict:
+def _prepare_bases(specs, given: dict[str, str]) -> dict:
     """Train (or find) each base once, before runs start, so parallel runs never train the same one."""
     from methods.base.train import obtain_base
 
     ckpts = {}
     for spec in specs:
         key = (spec.task, spec.base)
-        if spec.base and key not in ckpts:
+        if spec.base and spec.task in given:
+            ckpts[key] = given[spec.task]
+        elif spec.base and key not in ckpts:
             print(f"base policy {spec.base} for {spec.task} ...", file=sys.stderr)
             result, _ = obtain_base(spec.task, spec.base, spec.profile, demos_path=spec.demos)
             ckpts[key] = str(result.checkpoint)
@@ -359,6 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
     p.add_argument("--demos", action="append", default=[], metavar="[TASK=]PATH",
                    help="demonstrations for training bases (repeatable; without TASK= for every task)")
+    p.add_argument("--base-ckpt", action="append", default=[], metavar="TASK=PATH",
+                   help="use this base checkpoint for TASK instead of the stored/trained one (repeatable)")
     p.add_argument("--plugin", action="append", default=[], metavar="FILE.py")
     p.add_argument("--executor", default="local", choices=["local", "slurm"])
     p.add_argument("--jobs", type=int, default=None, help="local: runs at once (default: one per core)")

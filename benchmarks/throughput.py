@@ -53,12 +53,12 @@ def sb3(task: str, warm: int, steps: int, threads: int) -> dict:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from tasks.envs import make_env
-    from tasks.registry import get_task
+    from tasks.registry import get_task, suite_module
 
     spec = get_task(task)
     torch.set_num_threads(threads)
-    venv = DummyVecEnv([lambda: make_env(spec) for _ in range(4)])
+    # the raw env (SB3's Monitor adds its own episode info), same horizon
+    venv = DummyVecEnv([lambda: suite_module(spec.suite).make_env(spec) for _ in range(4)])
     marks = {}
 
     class Clock(BaseCallback):
@@ -139,16 +139,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4000, help="env steps measured with updates")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--only-sb3", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     result = {"task": args.task, "base": args.base, "threads": args.threads, **NETS}
-    result["limit"] = limit(args.task, args.base, args.threads, args.base_ckpt, args.demos)
-    print("limit:", json.dumps(result["limit"]), flush=True)
-    result["ours"] = ours(args.task, args.base, args.warm, args.steps, args.threads, args.base_ckpt, args.demos)
-    print("ours:", json.dumps({k: v for k, v in result["ours"].items() if k != "summary"}), flush=True)
+    if not args.only_sb3:
+        result["limit"] = limit(args.task, args.base, args.threads, args.base_ckpt, args.demos)
+        print("limit:", json.dumps(result["limit"]), flush=True)
+        result["ours"] = ours(args.task, args.base, args.warm, args.steps, args.threads, args.base_ckpt, args.demos)
+        print("ours:", json.dumps({k: v for k, v in result["ours"].items() if k != "summary"}), flush=True)
     if not args.no_sb3:
         result["sb3"] = sb3(args.task, args.warm, args.steps, args.threads)
         print("sb3:", json.dumps(result["sb3"]), flush=True)
+    if args.only_sb3:
+        return
     ours_sps, lim = result["ours"]["env_steps_per_s"], result["limit"]["env_steps_per_s"]
     print(f"ours {ours_sps:.1f} env-steps/s, limit {lim:.1f} (overhead {lim / ours_sps - 1:+.0%})"
           + (f", SB3 {result['sb3']['env_steps_per_s']:.1f} (ours/SB3 {ours_sps / result['sb3']['env_steps_per_s']:.2f}x)"
