@@ -122,14 +122,29 @@ def cmd_quickstart(args) -> int:
     trained, _ = obtain_base("maniskill/StackCube", "bet", "quick", QUICKSTART_BASE, num_demos=args.num)
     print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
           f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
-    print("\n== Policy Decorator refining it online for a few thousand steps (`bench train` runs real ones) ==")
-    from methods.online import train_online
+    print("\n== a small sweep: Policy Decorator, Residual RL and the base alone refining it online, "
+          "2 seeds x 1500 env steps (`bench run` runs real ones) ==")
+    import os
+    from pathlib import Path
 
-    run = train_online("maniskill/StackCube", "policy_decorator", "bet", steps=1500, overrides=QUICKSTART_ONLINE,
-                       out="results/quickstart/policy_decorator", base_checkpoint=trained.checkpoint, force=True)
-    print(f"success {run['base_success']:.0%} at step 0 -> {run['final_success']:.0%} after {run['env_steps']} "
-          f"env steps ({run['env_steps_per_s']} env-steps/s); run directory {run['run_dir']}")
-    return 0 if run["status"] == "done" else 1
+    from bench.executors import LocalPool
+    from bench.plots import make_figures
+    from bench.results import load_results
+    from bench.sweep import expand
+    from bench.tables import render, summary
+
+    out = Path("results/quickstart")
+    specs, _ = expand("policy_decorator,residual_rl,base", "maniskill/StackCube", 2, steps=1500,
+                      overrides=QUICKSTART_ONLINE)
+    ckpt = {("maniskill/StackCube", "bet"): str(trained.checkpoint)}
+    outcomes = LocalPool(max(1, min(4, os.cpu_count() or 1))).run(specs, out, ckpt)
+    if any(o.status != "done" for o in outcomes):
+        return 1
+    table = load_results(out)
+    print(render(summary(table), "markdown"), end="")
+    figures = make_figures(table, out / "figures", cache_dir=out / ".cache", reps=500)
+    print("figures: " + ", ".join(str(p) for p in figures if p.suffix == ".png"))
+    return 0
 
 
 QUICKSTART_ONLINE = ["sac.learning_starts=500", "sac.batch_size=128", "engine.eval_every=750",
