@@ -137,7 +137,8 @@ class TrainJob:
         proc = subprocess.run(command, capture_output=True, text=True)
         status, error = run_state(self.spec.run_dir(self.out))
         if proc.returncode != 0 and status != "done":
-            raise RuntimeError(error or proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed")
+            last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "bench train failed"
+            raise RuntimeError(error or last)
         return {"run_dir": str(self.spec.run_dir(self.out)), "status": status}
 
     def checkpoint(self, *args, **kwargs):
