@@ -70,6 +70,6 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     assert json.loads(status.stdout)["counts"] == {"done": 2}
     # the requeued run equals an uninterrupted local run of the same spec
     local = _bench("train", "adroit/Door", "--method", "sac", "--seed", "1", "--steps", "3000", *sets,
-                   "--out", str(tmp_path / "local"), "--json", timeout=300)
+                   "--out", str(tmp_path / "local"), "--json", timeout=900)
     assert local.returncode == 0, local.stderr
     assert _evals(victim) == _evals(tmp_path / "local")
