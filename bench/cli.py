@@ -98,7 +98,7 @@ def cmd_quickstart(args) -> int:
     from tasks.envs import make_vec_env
 
     print("== tasks ==")
-    cmd_list(argparse.Namespace(json=False))
+    cmd_list(argparse.Namespace(what="tasks", json=False))
     print(f"\n== {args.num} motion-planning demos for maniskill/StackCube ==")
     result = obtain("maniskill/StackCube", num=args.num, workers=args.workers)
     print(f"{result.dataset.num_episodes} demos, success {result.dataset.success_rate:.0%}: {result.path}")
