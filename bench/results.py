@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -17,6 +18,7 @@ import pandas as pd
 from tasks.errors import BenchError
 
 METRICS = ("success_once", "success_at_end", "return", "length")
+STALE_SECONDS = 1800  # a "running" run whose files have not changed for this long was probably killed
 KEYS = ["task", "method", "variant", "seed"]
 
 
@@ -36,6 +38,8 @@ def run_table(root: str | Path) -> pd.DataFrame:
         except (OSError, json.JSONDecodeError):
             continue
         status = "done" if (run_dir / "DONE").exists() else info.get("status", "pending")
+        if status == "running" and time.time() - _last_write(run_dir) > STALE_SECONDS:
+            status = "stale"  # rerunning the sweep resumes it
         evals = _read_eval(run_dir)
         rows.append({"task": info.get("task"), "method": info.get("method"), "variant": run_dir.parent.name,
                      "seed": info.get("seed"), "status": status, "error": info.get("error"),
@@ -43,6 +47,11 @@ def run_table(root: str | Path) -> pd.DataFrame:
                      "run_dir": str(run_dir)})
     return pd.DataFrame(rows, columns=["task", "method", "variant", "seed", "status", "error", "evals",
                                        "last_step", "run_dir"])
+
+
+def _last_write(run_dir: Path) -> float:
+    paths = [run_dir / n for n in ("run.json", "train.csv", "eval.csv", "checkpoints/last.pt")]
+    return max((p.stat().st_mtime for p in paths if p.exists()), default=0.0)
 
 
 def _read_eval(run_dir: Path) -> pd.DataFrame:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -127,6 +128,10 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     assert any("truncated to the 2 evaluation steps" in m and "[3]" in m for m in messages)
     assert any("different seed sets" in m for m in messages)
     assert set(run_table(tmp_path).status) == {"done", "running"}
+    old = time.time() - 2 * 3600  # a running run whose files stopped changing long ago was killed
+    for f in (tmp_path / "adroit/Door/policy_decorator/bet/seed=3").iterdir():
+        os.utime(f, (old, old))
+    assert "stale" in set(run_table(tmp_path).status)
 
 
 def test_empty_or_partial_results_give_a_clear_message(tmp_path):
