@@ -167,4 +167,3 @@ class ResidualRL(PolicyDecorator):
     def __init__(self, cfg: ResidualConfig, ctx):
         super().__init__(DecoratorConfig(actor_input=cfg.actor_input, critic_input=cfg.critic_input,
                                          progressive=False, bounded=False), ctx)
-        self.cfg_public = cfg

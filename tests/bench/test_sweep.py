@@ -53,11 +53,6 @@ def test_ablation_grids():
         expand("jsr", "adroit/Door", 1)
 
 
-def _fake_specs(tmp_path, n):
-    specs, _ = expand("base", "adroit/Door", n)
-    return specs
-
-
 def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
     """The pool's bound, measured on real subprocesses that record when they run."""
     marks = tmp_path / "marks"
@@ -73,7 +68,7 @@ def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ex, "_train_command", lambda spec, out, ckpt: [sys.executable, str(script), "--out",
                                                                         str(spec.run_dir(out))])
-    specs = _fake_specs(tmp_path, 7)
+    specs, _ = expand("base", "adroit/Door", 7)
     outcomes = LocalPool(jobs=3, progress=False).run(specs, tmp_path / "sweep", {})
     assert [o.status for o in outcomes] == ["done"] * 7
     spans = [tuple(map(float, p.read_text().split())) for p in marks.iterdir()]
