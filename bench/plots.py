@@ -3,7 +3,10 @@
 - ``curves``: success vs env steps per task (one panel each, one legend), mean +- std over
   seeds, the base's step-0 success dashed;
 - ``final``: final success per task and method, bars with every seed as a dot;
-- ``ablation``: final success per variant, for methods run with several variants;
+- ``ablation_<param>``: for a method run over a numeric grid of one parameter (``--ablation
+  alpha`` or ``H``), success curves per value, as in the paper's alpha and H figures;
+- ``ablation``: final success per variant, for the other ablations (components, actor and
+  critic inputs);
 - ``aggregate``, ``iqm_curve``, ``profile``, ``improvement``: rliable aggregates over tasks
   (IQM / mean / median / optimality gap with 95% CIs, IQM vs steps, performance profile,
   probability that Policy Decorator improves on each other method).
@@ -18,6 +21,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
@@ -58,11 +62,13 @@ def curves_figure(curves: pd.DataFrame, out: Path) -> list[Path]:
     return _save(build_curves(curves), out, "curves")
 
 
-def build_curves(curves: pd.DataFrame):
-    """The success-curve figure: one panel per task (extra grid cells switched off)."""
+def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None = None,
+                 colors: dict[str, tuple] | None = None, title: str | None = None):
+    """The success-curve figure: one panel per task (extra grid cells switched off); ``algos``
+    (method, variant, label) picks and orders the lines, default every cell."""
     tasks = sorted(curves.index.get_level_values("task").unique())
-    algos = _algorithms(curves)
-    colors = _colors([a[2] for a in algos])
+    algos = algos or _algorithms(curves)
+    colors = colors or _colors([a[2] for a in algos])
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
@@ -84,21 +90,96 @@ def build_curves(curves: pd.DataFrame):
         ax.set_xlabel("env steps")
         ax.set_ylabel("success rate")
         ax.grid(alpha=0.3)
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _short_number(x)))
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False,
                bbox_to_anchor=(0.5, -0.02 - 0.04 * math.ceil(len(labels) / 5)))
+    if title:
+        fig.suptitle(title, fontsize=12)
     fig.tight_layout()
     return fig
 
 
-def final_figure(curves: pd.DataFrame, out: Path, name: str = "final", by_variant: bool = False) -> list[Path]:
+def variant_params(variant: str) -> dict[str, str]:
+    """``bet-alpha=0.1`` -> {"alpha": "0.1"}: the ablation overrides a variant name encodes."""
+    return dict(part.split("=", 1) for part in variant.split("-") if "=" in part)
+
+
+def _number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def _short_number(value: float) -> str:
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(value) >= scale:
+            return f"{value / scale:g}{suffix}"
+    return f"{value:g}"
+
+
+def _value_label(key: str, value: float) -> str:
+    return f"α = {value:g}" if key == "alpha" else f"{key} = {_short_number(value)}"
+
+
+COMPONENTS = ("residual", "progressive", "bounded")
+
+
+def _variant_label(method: str, variant: str) -> str:
+    """A bar's label: the enabled components, or the parameters the variant sets."""
+    params = variant_params(variant)
+    if params and set(params) <= set(COMPONENTS):
+        text = " + ".join(k for k in COMPONENTS if params.get(k) == "1") or "no component"
+    else:
+        text = ", ".join(f"{k}={v}" for k, v in params.items()) or variant
+    return f"{method}: {text}"
+
+
+def ablation_figures(curves: pd.DataFrame, out: Path) -> list[Path]:
+    return [path for name, fig in build_ablations(curves) for path in _save(fig, out, name)]
+
+
+def build_ablations(curves: pd.DataFrame) -> list[tuple[str, object]]:
+    """(name, figure) per ablation. Variants of a method that set the same parameters form a
+    family: one numeric parameter gives curves per value (sequential colours, the paper's alpha
+    and H figures); the other families share one figure of final-success bars."""
+    figures, bars = [], []
+    index = curves.index.to_frame(index=False)[["method", "variant"]].drop_duplicates()
+    for method, group in index.groupby("method"):
+        families: dict[tuple[str, ...], list[str]] = {}
+        for variant in group.variant:
+            families.setdefault(tuple(sorted(variant_params(variant))), []).append(variant)
+        for keys, variants in families.items():
+            if len(variants) < 2:
+                continue
+            values = [_number(variant_params(v)[keys[0]]) for v in variants] if len(keys) == 1 else [None]
+            if None in values:
+                bars += [(method, v) for v in variants]
+                continue
+            ordered = sorted(zip(values, variants))
+            cmap = plt.get_cmap("viridis")
+            algos = [(method, v, _value_label(keys[0], x)) for x, v in ordered]
+            colors = {label: cmap(0.9 * i / max(1, len(algos) - 1)) for i, (_, _, label) in enumerate(algos)}
+            name = f"ablation_{keys[0]}" if index.method.nunique() == 1 else f"ablation_{method}_{keys[0]}"
+            figures.append((name, build_curves(curves, algos, colors, title=f"{method}: {keys[0]} ablation")))
+    if bars:
+        keep = pd.MultiIndex.from_frame(curves.index.to_frame(index=False)[["method", "variant"]]).isin(bars)
+        figures.append(("ablation", build_final(curves[keep], by_variant=True)))
+    return figures
+
+
+def final_figure(curves: pd.DataFrame, out: Path) -> list[Path]:
+    return _save(build_final(curves), out, "final")
+
+
+def build_final(curves: pd.DataFrame, by_variant: bool = False):
     tasks = sorted(curves.index.get_level_values("task").unique())
     algos = _algorithms(curves)
     if by_variant:
-        algos = [(m, v, f"{m} ({v})") for m, v, _ in algos]
+        algos = [(m, v, _variant_label(m, v)) for m, v, _ in algos]
     colors = _colors([a[2] for a in algos])
     width = 0.8 / len(algos)
     fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(tasks) * max(1, len(algos)) * 0.45 + 2), 3.6))
@@ -120,7 +201,7 @@ def final_figure(curves: pd.DataFrame, out: Path, name: str = "final", by_varian
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     fig.tight_layout()
-    return _save(fig, out, name)
+    return fig
 
 
 def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000) -> list[Path]:
@@ -170,10 +251,7 @@ def make_figures(table: pd.DataFrame, out: Path, cache_dir: Path, metric: str = 
 
     curves = align(table, metric, warn=warn)
     paths = curves_figure(curves, out) + final_figure(curves, out)
-    many = curves.index.to_frame(index=False).groupby("method")["variant"].nunique()
-    if (many > 1).any():
-        ablated = curves[curves.index.get_level_values("method").isin(many[many > 1].index)]
-        paths += final_figure(ablated, out, name="ablation", by_variant=True)
+    paths += ablation_figures(curves, out)
     tasks = curves.index.get_level_values("task").nunique()
     seeds = curves.groupby(level=["task", "method", "variant"]).size().min()
     if seeds >= 2 and tasks >= 1:

@@ -179,3 +179,28 @@ def test_rliable_intervals_are_reproducible_and_cached(tmp_path):
     assert np.array_equal(cached["ci"]["a"], again["ci"]["a"])
     with pytest.raises(BenchError, match="must be \\(runs, tasks\\)"):
         aggregate.interval_estimates({"a": rng.random(5)}, reps=10)
+
+
+def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_path):
+    from bench.plots import build_ablations
+    from bench.sweep import ALPHA_GRID, H_GRID
+
+    steps = np.array([0, 100, 200])
+    variants = ([f"bet-{suffix}" for kind in ("alpha", "H", "components") for suffix, _ in ablation_points(kind)]
+                + ["bet"])
+    for task in ("adroit/Door", "maniskill/StackCube"):
+        for v, variant in enumerate(variants):
+            for seed in range(2):
+                write_run(tmp_path / task / "policy_decorator" / variant / f"seed={seed}", task,
+                          "policy_decorator", seed, np.array([0.4, 0.5, 0.4 + 0.01 * v]), steps)
+    figures = dict(build_ablations(align(load_results(tmp_path), warn=lambda *a, **k: None)))
+    assert set(figures) == {"ablation_alpha", "ablation_H", "ablation"}
+    alpha = figures["ablation_alpha"]
+    assert sum(ax.axison for ax in alpha.axes) == 2  # one panel per task
+    labels = alpha.axes[0].get_legend_handles_labels()[1]
+    assert labels == [f"α = {a:g}" for a in ALPHA_GRID] + ["base policy (step 0)"]  # ordered by value
+    h_labels = figures["ablation_H"].axes[0].get_legend_handles_labels()[1]
+    assert h_labels[:len(H_GRID)] == ["H = 0", "H = 30k", "H = 100k", "H = 300k", "H = 1M"]
+    bars = figures["ablation"].axes[0].get_legend_handles_labels()[1]
+    assert len(set(bars)) == 8  # the 8 component combinations only, each named by what it enables
+    assert {"policy_decorator: no component", "policy_decorator: residual + progressive + bounded"} <= set(bars)
