@@ -111,20 +111,39 @@ def performance_profile(scores: dict[str, np.ndarray], reps: int = 2_000, cache_
     return _cached(cache_dir, {"kind": "profile", "reps": reps, "scores": scores}, compute)
 
 
+def _improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) + P(X = Y) / 2 per task, averaged over tasks: the Mann-Whitney U / (n m) that
+    rliable's ``probability_of_improvement`` computes, for (..., runs, tasks) stacks at once."""
+    greater = (x[..., :, None, :] > y[..., None, :, :]).mean(axis=(-3, -2))
+    equal = (x[..., :, None, :] == y[..., None, :, :]).mean(axis=(-3, -2))
+    return (greater + 0.5 * equal).mean(axis=-1)
+
+
+def _resample_runs(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """(reps, runs, tasks): runs drawn with replacement within each task (stratified bootstrap)."""
+    index = rng.integers(0, x.shape[0], size=(reps, *x.shape))
+    return np.take_along_axis(np.broadcast_to(x, (reps, *x.shape)), index, axis=1)
+
+
 def probability_of_improvement(scores: dict[str, np.ndarray], reference: str, reps: int = 2_000,
                                cache_dir: Path | None = None) -> dict:
-    """P(reference > other) for every other algorithm, with CIs."""
-    from rliable import library as rly
-    from rliable import metrics
-
+    """P(reference > other) for every other algorithm, with 95% percentile CIs from a stratified
+    independent bootstrap of both algorithms' runs, as rliable's; vectorised over the bootstrap
+    (rliable calls scipy's Mann-Whitney once per task and replicate: 258 s for 9 methods x 8 tasks)."""
     others = [a for a in scores if a != reference]
     if reference not in scores or not others:
         return {}
     pairs = {f"{reference},{o}": (scores[reference], scores[o]) for o in others}
 
     def compute():
-        np.random.seed(SEED)
-        point, ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps)
+        rng = np.random.default_rng(SEED)
+        point, ci = {}, {}
+        for pair, (x, y) in pairs.items():
+            block = max(1, 4_000_000 // (x.shape[0] * y.shape[0] * x.shape[1]))  # bounded memory
+            samples = np.concatenate([_improvement(_resample_runs(x, n, rng), _resample_runs(y, n, rng))
+                                      for n in [block] * (reps // block) + [reps % block] if n])
+            point[pair] = float(_improvement(x, y))
+            ci[pair] = np.percentile(samples, [2.5, 97.5]).reshape(2, 1)
         return {"point": point, "ci": ci}
 
     return _cached(cache_dir, {"kind": "poi", "reps": reps, "scores": pairs}, compute)

@@ -204,3 +204,23 @@ def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_
     bars = figures["ablation"].axes[0].get_legend_handles_labels()[1]
     assert len(set(bars)) == 8  # the 8 component combinations only, each named by what it enables
     assert {"policy_decorator: no component", "policy_decorator: residual + progressive + bounded"} <= set(bars)
+
+
+def test_probability_of_improvement_matches_rliable():
+    from rliable import library as rly
+    from rliable import metrics
+
+    from bench import aggregate
+
+    rng = np.random.default_rng(2)
+    scores = {"policy_decorator": rng.random((6, 4)).round(1), "other": (0.8 * rng.random((5, 4))).round(1)}
+    ours = aggregate.probability_of_improvement(scores, "policy_decorator", reps=1000)
+    expected = metrics.probability_of_improvement(scores["policy_decorator"], scores["other"])  # ties included
+    assert ours["point"]["policy_decorator,other"] == pytest.approx(expected)
+    np.random.seed(0)
+    _, theirs = rly.get_interval_estimates({"p": (scores["policy_decorator"], scores["other"])},
+                                           metrics.probability_of_improvement, reps=1000)
+    assert ours["ci"]["policy_decorator,other"].shape == theirs["p"].shape == (2, 1)
+    assert np.abs(ours["ci"]["policy_decorator,other"] - theirs["p"]).max() < 0.04  # bootstrap noise only
+    again = aggregate.probability_of_improvement(scores, "policy_decorator", reps=1000)
+    assert np.array_equal(again["ci"]["policy_decorator,other"], ours["ci"]["policy_decorator,other"])
