@@ -284,6 +284,10 @@ def cmd_status(args) -> int:
     print("total: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     for run in runs[runs.status == "failed"].itertuples():
         print(f"failed: {run.run_dir}: {run.error}")
+    lost = int(runs.status.isin(["killed", "stale", "interrupted"]).sum())
+    if lost:
+        print(f"{lost} runs stopped before finishing (killed, stale or interrupted): "
+              "rerun the sweep command to resume them from their checkpoints")
     return 0
 
 

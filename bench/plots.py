@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from bench import aggregate  # noqa: E402
+from bench.results import number, variant_params  # noqa: E402
 
 REFERENCE = "policy_decorator"
 
@@ -90,7 +91,7 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
         ax.set_xlabel("env steps")
         ax.set_ylabel("success rate")
         ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _short_number(x)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _shortnumber(x)))
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
@@ -102,19 +103,7 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     return fig
 
 
-def variant_params(variant: str) -> dict[str, str]:
-    """``bet-alpha=0.1`` -> {"alpha": "0.1"}: the ablation overrides a variant name encodes."""
-    return dict(part.split("=", 1) for part in variant.split("-") if "=" in part)
-
-
-def _number(text: str) -> float | None:
-    try:
-        return float(text)
-    except ValueError:
-        return None
-
-
-def _short_number(value: float) -> str:
+def _shortnumber(value: float) -> str:
     for scale, suffix in ((1e6, "M"), (1e3, "k")):
         if abs(value) >= scale:
             return f"{value / scale:g}{suffix}"
@@ -122,7 +111,7 @@ def _short_number(value: float) -> str:
 
 
 def _value_label(key: str, value: float) -> str:
-    return f"α = {value:g}" if key == "alpha" else f"{key} = {_short_number(value)}"
+    return f"α = {value:g}" if key == "alpha" else f"{key} = {_shortnumber(value)}"
 
 
 COMPONENTS = ("residual", "progressive", "bounded")
@@ -155,7 +144,7 @@ def build_ablations(curves: pd.DataFrame) -> list[tuple[str, object]]:
         for keys, variants in families.items():
             if len(variants) < 2:
                 continue
-            values = [_number(variant_params(v)[keys[0]]) for v in variants] if len(keys) == 1 else [None]
+            values = [number(variant_params(v)[keys[0]]) for v in variants] if len(keys) == 1 else [None]
             if None in values:
                 bars += [(method, v) for v in variants]
                 continue

@@ -9,6 +9,7 @@ cell rectangular, truncating to the steps all its seeds have and saying what it 
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import time
 from pathlib import Path
@@ -20,6 +21,25 @@ from tasks.errors import BenchError
 METRICS = ("success_once", "success_at_end", "return", "length")
 STALE_SECONDS = 1800  # a "running" run whose files have not changed for this long was probably killed
 KEYS = ["task", "method", "variant", "seed"]
+
+
+def variant_params(variant: str) -> dict[str, str]:
+    """``bet-alpha=0.1`` -> {"alpha": "0.1"}: the ablation overrides a variant name encodes."""
+    return dict(part.split("=", 1) for part in variant.split("-") if "=" in part)
+
+
+def number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def variant_order(variant: str) -> tuple:
+    """Sort key: variants of one ablation family together, numeric values in numeric order."""
+    params = variant_params(variant)
+    return (tuple(sorted(params)), tuple((number(v) is None, number(v) or 0.0, v) for _, v in sorted(params.items())),
+            variant)
 
 
 def find_runs(root: str | Path) -> list[Path]:
@@ -38,8 +58,8 @@ def run_table(root: str | Path) -> pd.DataFrame:
         except (OSError, json.JSONDecodeError):
             continue
         status = "done" if (run_dir / "DONE").exists() else info.get("status", "pending")
-        if status == "running" and time.time() - _last_write(run_dir) > STALE_SECONDS:
-            status = "stale"  # rerunning the sweep resumes it
+        if status == "running":
+            status = _running_or_not(info, run_dir)
         evals = _read_eval(run_dir)
         rows.append({"task": info.get("task"), "method": info.get("method"), "variant": run_dir.parent.name,
                      "seed": info.get("seed"), "status": status, "error": info.get("error"),
@@ -47,6 +67,23 @@ def run_table(root: str | Path) -> pd.DataFrame:
                      "run_dir": str(run_dir)})
     return pd.DataFrame(rows, columns=["task", "method", "variant", "seed", "status", "error", "evals",
                                        "last_step", "run_dir"])
+
+
+def _running_or_not(info: dict, run_dir: Path) -> str:
+    """A run that says "running" but cannot have said otherwise (kill -9, node lost): on this
+    host its process is checked (``killed``); elsewhere, files unchanged for 30 min (``stale``).
+    Rerunning the sweep resumes either."""
+    pid, host = info.get("pid"), info.get("provenance", {}).get("host")
+    if pid and host == socket.gethostname():
+        return "running" if _is_bench_process(int(pid)) else "killed"
+    return "stale" if time.time() - _last_write(run_dir) > STALE_SECONDS else "running"
+
+
+def _is_bench_process(pid: int) -> bool:
+    try:
+        return b"bench" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 def _last_write(run_dir: Path) -> float:

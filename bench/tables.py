@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from bench.results import align
+from bench.results import align, variant_order
 
 FORMATS = ("markdown", "latex", "csv", "json")
 
@@ -31,6 +31,7 @@ def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float 
                      "auc": float(auc.mean()), f"steps_to_{threshold:g}": float(np.nanmedian(reach))
                      if not np.isnan(reach).all() else None,
                      "reached": int(np.sum(~np.isnan(reach))), "last_step": int(steps[-1])})
+    rows.sort(key=lambda r: (r["task"], r["method"], variant_order(r["variant"])))
     return pd.DataFrame(rows)
 
 

@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import importlib.metadata
 import json
+import os
 import platform
 import socket
 import subprocess
@@ -164,8 +165,8 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
     info = json.loads(info_path.read_text()) if info_path.exists() else {
         "task": config.task, "method": config.method_name, "base": config.base, "seed": seed, "profile": profile,
         "resumes": -1, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    info.update(status="running", resumes=info["resumes"] + 1, provenance=provenance(seed), base_policy=base_info,
-                started=time.strftime("%Y-%m-%dT%H:%M:%S"), error=None)
+    info.update(status="running", pid=os.getpid(), resumes=info["resumes"] + 1, provenance=provenance(seed),
+                base_policy=base_info, started=time.strftime("%Y-%m-%dT%H:%M:%S"), error=None)
     atomic_write(info_path, json.dumps(info, indent=2))
 
     status, error, summary, engine = "failed", None, {}, None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -127,6 +128,15 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     for f in (tmp_path / "adroit/Door/policy_decorator/bet/seed=3").iterdir():
         os.utime(f, (old, old))
     assert "stale" in set(run_table(tmp_path).status)
+    # on this host the run's process is checked: a pid that is not a bench process is a killed run
+    info_path = tmp_path / "adroit/Door/policy_decorator/bet/seed=3/run.json"
+    info = json.loads(info_path.read_text())
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "bench", "train"])
+    info_path.write_text(json.dumps({**info, "pid": proc.pid, "provenance": {"host": socket.gethostname()}}))
+    assert set(run_table(tmp_path).status) == {"done", "running"}
+    proc.kill()
+    proc.wait()
+    assert set(run_table(tmp_path).status) == {"done", "killed"}
 
 
 def test_empty_or_partial_results_give_a_clear_message(tmp_path):
