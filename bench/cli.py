@@ -221,8 +221,11 @@ def cmd_run(args) -> int:
     for spec in {(s.task, s.method, s.base): s for s in specs}.values():
         resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "sweep.json", json.dumps({"argv": sys.argv[1:], "skipped": skipped,
-                                                  "runs": [s.train_args(out) for s in specs]}, indent=2))
+    manifest = out / "sweep.json"  # every run ever asked for in OUT (bench status counts the pending)
+    runs = [s.train_args(out) for s in specs]
+    earlier = json.loads(manifest.read_text()).get("runs", []) if manifest.exists() else []
+    runs = [r for r in earlier if r not in runs] + runs
+    atomic_write(manifest, json.dumps({"argv": sys.argv[1:], "skipped": skipped, "runs": runs}, indent=2))
     given = {}
     for item in args.base_ckpt:
         task, sep, path = item.rpartition("=")

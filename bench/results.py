@@ -65,8 +65,31 @@ def run_table(root: str | Path) -> pd.DataFrame:
                      "seed": info.get("seed"), "status": status, "error": info.get("error"),
                      "evals": len(evals), "last_step": int(evals["env_step"].max()) if len(evals) else None,
                      "run_dir": str(run_dir)})
+    seen = {Path(r["run_dir"]) for r in rows}
+    for task, method, variant, seed in _manifest_runs(Path(root)):
+        run_dir = Path(root) / task / method / variant / f"seed={seed}"
+        if run_dir not in seen:
+            rows.append({"task": task, "method": method, "variant": variant, "seed": seed, "status": "pending",
+                         "error": None, "evals": 0, "last_step": None, "run_dir": str(run_dir)})
     return pd.DataFrame(rows, columns=["task", "method", "variant", "seed", "status", "error", "evals",
                                        "last_step", "run_dir"])
+
+
+def _manifest_runs(root: Path) -> list[tuple[str, str, str, int]]:
+    """(task, method, variant, seed) of every run ``bench run`` asked for in ``root/sweep.json``."""
+    try:
+        runs = json.loads((root / "sweep.json").read_text()).get("runs", [])
+    except (OSError, json.JSONDecodeError):
+        return []
+    out = []
+    for args in runs:
+        try:
+            run_dir = Path(args[args.index("--out") + 1])
+            out.append((args[1], args[args.index("--method") + 1], run_dir.parent.name,
+                        int(args[args.index("--seed") + 1])))
+        except (ValueError, IndexError):
+            continue
+    return out
 
 
 def _running_or_not(info: dict, run_dir: Path) -> str:

@@ -155,6 +155,12 @@ def test_empty_or_partial_results_give_a_clear_message(tmp_path):
     out = bench("plot", str(tmp_path / "partial"))
     assert out.returncode == 2 and "none has evaluated" in out.stderr
     assert run_state(run) == ("running", None)
+    # runs the sweep asked for but that have not started are counted as pending
+    specs, _ = expand("jsrl", "adroit/Door", 2)
+    (tmp_path / "partial" / "sweep.json").write_text(json.dumps({"runs": [s.train_args(tmp_path / "partial")
+                                                                          for s in specs]}))
+    table = run_table(tmp_path / "partial").set_index("seed")
+    assert table.status.to_dict() == {0: "running", 1: "pending"}
 
 
 def test_plots_have_one_panel_per_task_and_are_written(tmp_path):
