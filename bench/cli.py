@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import signal
 import sys
 from collections.abc import Callable
 
@@ -441,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     func: Callable = args.func
+    signal.signal(signal.SIGTERM, _terminated)  # SLURM, the local pool: record "interrupted", exit 143
     quiet_stdout = getattr(args, "json", False)
     global _json_out
     _json_out = sys.stdout
@@ -451,9 +453,13 @@ def main(argv: list[str] | None = None) -> int:
     except BenchError as error:
         print(f"bench: error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
         print("bench: interrupted", file=sys.stderr)
-        return 130
+        return 143 if "SIGTERM" in str(interrupt) else 130
+
+
+def _terminated(signum, frame):
+    raise KeyboardInterrupt("SIGTERM")
 
 
 if __name__ == "__main__":

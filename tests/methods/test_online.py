@@ -175,6 +175,17 @@ def test_kill_9_and_restart_gives_the_uninterrupted_metrics(tmp_path):
     assert steps == [0, 600, 1200, 1800, 2400]
     again = subprocess.run(_bench(*common, "--out", str(cut)), check=True, env=env, capture_output=True, text=True)
     assert json.loads(again.stdout)["skipped"] is True
+    # SIGTERM (SLURM's requeue and preemption, the local pool stopping) is recorded, then resumed
+    term = tmp_path / "term"
+    proc = subprocess.Popen(_bench(*common, "--out", str(term)), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    while not (term / "checkpoints" / "last.pt").exists() and time.time() < deadline + 120:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait() == 143
+    assert json.loads((term / "run.json").read_text())["status"] == "interrupted"
+    subprocess.run(_bench(*common, "--out", str(term)), check=True, env=env, capture_output=True)
+    assert _comparable(term) == _comparable(whole)
 
 
 def test_residual_rl_jsrl_and_base_run(tmp_path):
