@@ -8,6 +8,7 @@ cell rectangular, truncating to the steps all its seeds have and saying what it 
 
 from __future__ import annotations
 
+import csv
 import json
 import socket
 import sys
@@ -49,9 +50,13 @@ def find_runs(root: str | Path) -> list[Path]:
     return sorted(p.parent for p in root.rglob("run.json") if ".submitit" not in p.parts)
 
 
-def run_table(root: str | Path) -> pd.DataFrame:
-    """One row per run: identity, status, error, evaluations so far, last evaluated step."""
-    rows = []
+RUN_COLUMNS = ["task", "method", "variant", "seed", "status", "error", "evals", "last_step", "run_dir"]
+
+
+def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
+    """(run row, its evaluation rows) for every run directory and every run the sweep manifest
+    names that has not started yet; each eval.csv is read once."""
+    runs = []
     for run_dir in find_runs(root):
         try:
             info = json.loads((run_dir / "run.json").read_text())
@@ -61,18 +66,22 @@ def run_table(root: str | Path) -> pd.DataFrame:
         if status == "running":
             status = _running_or_not(info, run_dir)
         evals = _read_eval(run_dir)
-        rows.append({"task": info.get("task"), "method": info.get("method"), "variant": run_dir.parent.name,
-                     "seed": info.get("seed"), "status": status, "error": info.get("error"),
-                     "evals": len(evals), "last_step": int(evals["env_step"].max()) if len(evals) else None,
-                     "run_dir": str(run_dir)})
-    seen = {Path(r["run_dir"]) for r in rows}
+        runs.append(({"task": info.get("task"), "method": info.get("method"), "variant": run_dir.parent.name,
+                      "seed": info.get("seed"), "status": status, "error": info.get("error"), "evals": len(evals),
+                      "last_step": max(int(float(r["env_step"])) for r in evals) if evals else None,
+                      "run_dir": str(run_dir)}, evals))
+    seen = {Path(row["run_dir"]) for row, _ in runs}
     for task, method, variant, seed in _manifest_runs(Path(root)):
         run_dir = Path(root) / task / method / variant / f"seed={seed}"
         if run_dir not in seen:
-            rows.append({"task": task, "method": method, "variant": variant, "seed": seed, "status": "pending",
-                         "error": None, "evals": 0, "last_step": None, "run_dir": str(run_dir)})
-    return pd.DataFrame(rows, columns=["task", "method", "variant", "seed", "status", "error", "evals",
-                                       "last_step", "run_dir"])
+            runs.append(({"task": task, "method": method, "variant": variant, "seed": seed, "status": "pending",
+                          "error": None, "evals": 0, "last_step": None, "run_dir": str(run_dir)}, []))
+    return runs
+
+
+def run_table(root: str | Path) -> pd.DataFrame:
+    """One row per run: identity, status, error, evaluations so far, last evaluated step."""
+    return pd.DataFrame([row for row, _ in _scan(root)], columns=RUN_COLUMNS)
 
 
 def _manifest_runs(root: Path) -> list[tuple[str, str, str, int]]:
@@ -114,37 +123,32 @@ def _last_write(run_dir: Path) -> float:
     return max((p.stat().st_mtime for p in paths if p.exists()), default=0.0)
 
 
-def _read_eval(run_dir: Path) -> pd.DataFrame:
-    path = run_dir / "eval.csv"
-    if not path.exists():
-        return pd.DataFrame(columns=["env_step"])
-    try:
-        return pd.read_csv(path)
-    except (pd.errors.EmptyDataError, pd.errors.ParserError):
-        return pd.DataFrame(columns=["env_step"])
+def _read_eval(run_dir: Path) -> list[dict]:
+    try:  # written whole (temp file + rename), so never half a file
+        with open(run_dir / "eval.csv", newline="") as f:
+            return list(csv.DictReader(f))
+    except OSError:
+        return []
 
 
 def load_results(root: str | Path, include_unfinished: bool = True) -> pd.DataFrame:
     """The tidy table: one row per run x evaluation step x metric."""
-    runs = run_table(root)
-    if runs.empty:
+    runs = _scan(root)
+    if not runs:
         raise BenchError(f"no runs under {root} (expected run directories with run.json)")
-    frames = []
-    for run in runs.itertuples():
-        if not include_unfinished and run.status != "done":
+    records = []
+    for run, evals in runs:
+        if not include_unfinished and run["status"] != "done":
             continue
-        evals = _read_eval(Path(run.run_dir))
-        if evals.empty:
-            continue
-        metrics = [m for m in evals.columns if m in METRICS or m.startswith("jsrl_h")]
-        long = evals.melt(id_vars=["env_step"], value_vars=metrics, var_name="metric", value_name="value")
-        long = long.assign(task=run.task, method=run.method, variant=run.variant, seed=run.seed, status=run.status)
-        frames.append(long)
-    if not frames:
+        identity = tuple(run[k] for k in KEYS) + (run["status"],)
+        for row in evals:
+            step = int(float(row["env_step"]))
+            records += [identity + (step, m, v) for m, v in row.items() if m in METRICS or m.startswith("jsrl_h")]
+    if not records:
         raise BenchError(f"no evaluations yet under {root}: runs exist but none has evaluated")
-    table = pd.concat(frames, ignore_index=True)
+    table = pd.DataFrame.from_records(records, columns=KEYS + ["status", "env_step", "metric", "value"])
     table["value"] = pd.to_numeric(table["value"], errors="coerce")
-    return table[KEYS + ["status", "env_step", "metric", "value"]]
+    return table
 
 
 def align(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.DataFrame:
