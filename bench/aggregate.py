@@ -1,9 +1,15 @@
-"""rliable aggregates across tasks with stratified-bootstrap CIs, seeded and cached.
+"""Aggregates across tasks with stratified-bootstrap CIs (rliable's estimators), seeded and cached.
 
-Scores are success rates (already in [0, 1]). rliable expects (runs, tasks[, steps]) arrays per
-algorithm; shapes are checked (swapped axes silently give zero-width CIs, rliable#20), its
-bootstrap draws from the global NumPy RNG (seeded here before every call), and results are
-cached on disk keyed by a hash of the inputs.
+Scores are success rates (already in [0, 1]) as (runs, tasks[, steps]) arrays per algorithm;
+shapes are checked (swapped axes silently give zero-width CIs, rliable#20). The metrics are
+rliable's (IQM, mean, median of task means, optimality gap, score distribution, probability of
+improvement = Mann-Whitney U / (n m)) with its stratified bootstrap (runs resampled within each
+task, a run's whole curve together) and percentile CIs, but computed for all replicates at once
+in NumPy: rliable calls the metric once per replicate (per task and replicate for the
+probability of improvement), which took 16-260 s per figure for 9 methods x 8 tasks x 10 seeds.
+tests/bench/test_sweep.py checks the point estimates equal rliable's and the CIs agree to
+bootstrap noise. Draws come from a generator seeded per call (not the global NumPy state), and
+results are cached on disk keyed by a hash of the inputs.
 """
 
 from __future__ import annotations
@@ -49,7 +55,32 @@ def score_arrays(curves: pd.DataFrame, final_only: bool = True) -> tuple[dict[st
 
 
 def _iqm(x: np.ndarray) -> np.ndarray:
-    return scipy.stats.trim_mean(x.reshape(x.shape[0] * x.shape[1], -1), 0.25, axis=0)
+    """IQM over runs x tasks of (reps, runs, tasks[, steps]) -> (reps[, steps])."""
+    return scipy.stats.trim_mean(x.reshape(x.shape[0], x.shape[1] * x.shape[2], *x.shape[3:]), 0.25, axis=1)
+
+
+def _aggregates(x: np.ndarray) -> np.ndarray:
+    """(reps, runs, tasks) -> (reps, 4): IQM, mean, median of task means, optimality gap."""
+    return np.stack([_iqm(x), x.mean(axis=(1, 2)), np.median(x.mean(axis=1), axis=1),
+                     1.0 - np.minimum(x, 1.0).mean(axis=(1, 2))], axis=1)
+
+
+def _resample_runs(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """(reps, runs, tasks[, steps]): runs drawn with replacement within each task."""
+    index = rng.integers(0, x.shape[0], size=(reps, *x.shape[:2]))
+    index = index.reshape(index.shape + (1,) * (x.ndim - 2))
+    return np.take_along_axis(np.broadcast_to(x, (reps, *x.shape)), index, axis=1)
+
+
+def _bootstrap(stat, arrays: tuple[np.ndarray, ...], reps: int, rng: np.random.Generator) -> tuple:
+    """(point estimate, 95% percentile CI (2, ...)) of ``stat`` over independent stratified
+    resamples of each array; replicates computed in blocks of bounded memory."""
+    size = sum(a.size for a in arrays) * (arrays[0].shape[0] if len(arrays) > 1 else 1)
+    block = max(1, 4_000_000 // size)
+    samples = np.concatenate([stat(*(_resample_runs(a, n, rng) for a in arrays))
+                              for n in [block] * (reps // block) + [reps % block] if n])
+    point = stat(*(a[None] for a in arrays))[0]
+    return point, np.percentile(samples, [2.5, 97.5], axis=0)
 
 
 def _cached(cache_dir: Path | None, key: dict, compute):
@@ -67,86 +98,62 @@ def _cached(cache_dir: Path | None, key: dict, compute):
     return value
 
 
-def interval_estimates(scores: dict[str, np.ndarray], reps: int = 10_000, cache_dir: Path | None = None) -> dict:
-    """IQM, mean, median, optimality gap of final scores with 95% CIs."""
-    from rliable import library as rly
-    from rliable import metrics
-
+def _check_final(scores: dict[str, np.ndarray]) -> None:
     for name, s in scores.items():
         if s.ndim != 2:
             raise BenchError(f"{name}: final scores must be (runs, tasks), got {s.shape}")
 
-    def compute():
-        func = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),  # noqa: E731
-                                   metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
-        np.random.seed(SEED)
-        point, ci = rly.get_interval_estimates(scores, func, reps=reps)
-        return {"point": point, "ci": ci}
 
-    return _cached(cache_dir, {"kind": "intervals", "reps": reps, "scores": scores}, compute)
+def _per_algorithm(kind: str, scores: dict, stat, reps: int, cache_dir: Path | None) -> dict:
+    def compute():
+        rng = np.random.default_rng(SEED)
+        results = {name: _bootstrap(stat, arrays if isinstance(arrays, tuple) else (arrays,), reps, rng)
+                   for name, arrays in scores.items()}
+        return {"point": {n: r[0] for n, r in results.items()}, "ci": {n: r[1] for n, r in results.items()}}
+
+    return _cached(cache_dir, {"kind": kind, "reps": reps, "seed": SEED, "scores": scores}, compute)
+
+
+def interval_estimates(scores: dict[str, np.ndarray], reps: int = 10_000, cache_dir: Path | None = None) -> dict:
+    """IQM, mean, median, optimality gap of final scores: point (4,) and CI (2, 4) each."""
+    _check_final(scores)
+    return _per_algorithm("intervals", scores, _aggregates, reps, cache_dir)
 
 
 def iqm_curve(curves: dict[str, np.ndarray], reps: int = 2_000, cache_dir: Path | None = None) -> dict:
-    """IQM at every evaluation step with CIs (vectorised trim_mean, not a per-step loop)."""
-    from rliable import library as rly
+    """IQM at every evaluation step of (runs, tasks, steps) scores, with CIs (2, steps)."""
+    return _per_algorithm("iqm_curve", curves, _iqm, reps, cache_dir)
 
-    def compute():
-        np.random.seed(SEED)
-        point, ci = rly.get_interval_estimates(curves, _iqm, reps=reps)
-        return {"point": point, "ci": ci}
 
-    return _cached(cache_dir, {"kind": "iqm_curve", "reps": reps, "scores": curves}, compute)
+PROFILE_TAUS = np.linspace(0.0, 1.0, 41)
 
 
 def performance_profile(scores: dict[str, np.ndarray], reps: int = 2_000, cache_dir: Path | None = None) -> dict:
-    from rliable import library as rly
-
-    taus = np.linspace(0.0, 1.0, 41)
-
-    def compute():
-        np.random.seed(SEED)
-        profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
-        return {"taus": taus, "profiles": profiles, "ci": cis}
-
-    return _cached(cache_dir, {"kind": "profile", "reps": reps, "scores": scores}, compute)
+    """Score distribution (fraction of runs x tasks above tau) at each tau, with CIs."""
+    _check_final(scores)
+    result = _per_algorithm("profile", scores, lambda x: (x[..., None] > PROFILE_TAUS).mean(axis=(1, 2)),
+                            reps, cache_dir)
+    return {"taus": PROFILE_TAUS, "profiles": result["point"], "ci": result["ci"]}
 
 
 def _improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """P(X > Y) + P(X = Y) / 2 per task, averaged over tasks: the Mann-Whitney U / (n m) that
-    rliable's ``probability_of_improvement`` computes, for (..., runs, tasks) stacks at once."""
-    greater = (x[..., :, None, :] > y[..., None, :, :]).mean(axis=(-3, -2))
-    equal = (x[..., :, None, :] == y[..., None, :, :]).mean(axis=(-3, -2))
-    return (greater + 0.5 * equal).mean(axis=-1)
-
-
-def _resample_runs(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
-    """(reps, runs, tasks): runs drawn with replacement within each task (stratified bootstrap)."""
-    index = rng.integers(0, x.shape[0], size=(reps, *x.shape))
-    return np.take_along_axis(np.broadcast_to(x, (reps, *x.shape)), index, axis=1)
+    """P(X > Y) + P(X = Y) / 2 per task, averaged over tasks, for (reps, runs, tasks) stacks:
+    rliable's Mann-Whitney U / (n m), ties included."""
+    greater = (x[:, :, None, :] > y[:, None, :, :]).mean(axis=(1, 2))
+    equal = (x[:, :, None, :] == y[:, None, :, :]).mean(axis=(1, 2))
+    return (greater + 0.5 * equal).mean(axis=-1)[:, None]
 
 
 def probability_of_improvement(scores: dict[str, np.ndarray], reference: str, reps: int = 2_000,
                                cache_dir: Path | None = None) -> dict:
-    """P(reference > other) for every other algorithm, with 95% percentile CIs from a stratified
-    independent bootstrap of both algorithms' runs, as rliable's; vectorised over the bootstrap
-    (rliable calls scipy's Mann-Whitney once per task and replicate: 258 s for 9 methods x 8 tasks)."""
+    """P(reference > other) for every other algorithm: point (float) and CI (2, 1)."""
+    _check_final(scores)
     others = [a for a in scores if a != reference]
     if reference not in scores or not others:
         return {}
     pairs = {f"{reference},{o}": (scores[reference], scores[o]) for o in others}
-
-    def compute():
-        rng = np.random.default_rng(SEED)
-        point, ci = {}, {}
-        for pair, (x, y) in pairs.items():
-            block = max(1, 4_000_000 // (x.shape[0] * y.shape[0] * x.shape[1]))  # bounded memory
-            samples = np.concatenate([_improvement(_resample_runs(x, n, rng), _resample_runs(y, n, rng))
-                                      for n in [block] * (reps // block) + [reps % block] if n])
-            point[pair] = float(_improvement(x, y))
-            ci[pair] = np.percentile(samples, [2.5, 97.5]).reshape(2, 1)
-        return {"point": point, "ci": ci}
-
-    return _cached(cache_dir, {"kind": "poi", "reps": reps, "scores": pairs}, compute)
+    result = _per_algorithm("poi", pairs, _improvement, reps, cache_dir)
+    return {"point": {k: float(v[0]) for k, v in result["point"].items()}, "ci": result["ci"]}
 
 
 def to_jsonable(result: dict) -> dict:

@@ -171,9 +171,10 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
         algos = [(m, v, _variant_label(m, v)) for m, v, _ in algos]
     colors = _colors([a[2] for a in algos])
     width = 0.8 / len(algos)
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(tasks) * max(1, len(algos)) * 0.45 + 2), 3.6))
+    fig, ax = plt.subplots(figsize=(min(22.0, max(5.0, len(tasks) * (0.2 * len(algos) + 0.4) + 1)), 3.6))
     rng = np.random.default_rng(0)
     for j, (method, variant, label) in enumerate(algos):
+        xs, means, stds, dot_x, dot_y = [], [], [], [], []  # one bar and one scatter call per method
         for i, task in enumerate(tasks):
             try:
                 cell = curves.xs((task, method, variant), level=["task", "method", "variant"]).dropna(axis=1, how="all")
@@ -181,9 +182,12 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
                 continue
             final = cell.iloc[:, -1].to_numpy()
             x = i - 0.4 + width * (j + 0.5)
-            ax.bar(x, final.mean(), width * 0.9, color=colors[label], alpha=0.8,
-                   yerr=final.std(), capsize=2, label=label if i == 0 else None)
-            ax.scatter(x + rng.uniform(-width * 0.25, width * 0.25, len(final)), final, s=10, color="k", zorder=3)
+            xs.append(x), means.append(final.mean()), stds.append(final.std())
+            dot_x += list(x + rng.uniform(-width * 0.25, width * 0.25, len(final)))
+            dot_y += list(final)
+        if xs:
+            ax.bar(xs, means, width * 0.9, color=colors[label], alpha=0.8, yerr=stds, capsize=2, label=label)
+            ax.scatter(dot_x, dot_y, s=10, color="k", zorder=3)
     ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("final success rate")
@@ -206,8 +210,9 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     fig, _ = plot_utils.plot_interval_estimates(est["point"], est["ci"], metric_names=["IQM", "Mean", "Median",
                                                 "Optimality gap"], algorithms=names, colors=colors,
                                                 xlabel="final success rate", subfigure_width=3.2,
-                                                row_height=0.5, xlabel_y_coordinate=-0.2 - 0.5 / len(names))
-    fig.suptitle(f"{len(tasks)} tasks, final success, 95% stratified bootstrap CIs", y=1.25, fontsize=11)
+                                                row_height=0.5, xlabel_y_coordinate=-0.9 / len(names))
+    fig.suptitle(f"{len(tasks)} tasks, final success, 95% stratified bootstrap CIs", y=1 + 0.8 / len(names),
+                 fontsize=11)  # offsets in figure fractions: the figure is 0.5 inch per algorithm tall
     paths += _save(fig, out, "aggregate")
 
     curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)

@@ -222,21 +222,47 @@ def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_
     assert {"policy_decorator: no component", "policy_decorator: residual + progressive + bounded"} <= set(bars)
 
 
-def test_probability_of_improvement_matches_rliable():
+def test_aggregates_match_rliable():
+    """Our vectorised bootstrap against rliable's own functions: same point estimates, CIs equal
+    up to bootstrap noise (different random draws)."""
     from rliable import library as rly
     from rliable import metrics
 
     from bench import aggregate
 
     rng = np.random.default_rng(2)
-    scores = {"policy_decorator": rng.random((6, 4)).round(1), "other": (0.8 * rng.random((5, 4))).round(1)}
-    ours = aggregate.probability_of_improvement(scores, "policy_decorator", reps=1000)
-    expected = metrics.probability_of_improvement(scores["policy_decorator"], scores["other"])  # ties included
-    assert ours["point"]["policy_decorator,other"] == pytest.approx(expected)
+    final = {"policy_decorator": rng.random((6, 4)).round(1), "other": (0.8 * rng.random((5, 4))).round(1)}
+    curves = {"policy_decorator": rng.random((6, 4, 3))}
+
+    def close(ours, theirs, tol):
+        assert np.shape(ours) == np.shape(theirs)
+        assert np.abs(np.asarray(ours) - np.asarray(theirs)).max() < tol
+
+    def rliable(scores, func):
+        np.random.seed(0)
+        return rly.get_interval_estimates(scores, func, reps=2000)
+
+    ours = aggregate.interval_estimates(final, reps=2000)
+    funcs = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),  # noqa: E731
+                                metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
+    point, ci = rliable(final, funcs)
+    for name in final:
+        close(ours["point"][name], point[name], 1e-12)
+        close(ours["ci"][name], ci[name], 0.04)
+
+    ours = aggregate.iqm_curve(curves, reps=2000)
+    point, ci = rliable(curves, lambda x: np.array([metrics.aggregate_iqm(x[..., k]) for k in range(3)]))
+    close(ours["point"]["policy_decorator"], point["policy_decorator"], 1e-12)
+    close(ours["ci"]["policy_decorator"], ci["policy_decorator"], 0.05)
+
+    ours = aggregate.performance_profile(final, reps=2000)
     np.random.seed(0)
-    _, theirs = rly.get_interval_estimates({"p": (scores["policy_decorator"], scores["other"])},
-                                           metrics.probability_of_improvement, reps=1000)
-    assert ours["ci"]["policy_decorator,other"].shape == theirs["p"].shape == (2, 1)
-    assert np.abs(ours["ci"]["policy_decorator,other"] - theirs["p"]).max() < 0.04  # bootstrap noise only
-    again = aggregate.probability_of_improvement(scores, "policy_decorator", reps=1000)
-    assert np.array_equal(again["ci"]["policy_decorator,other"], ours["ci"]["policy_decorator,other"])
+    profiles, cis = rly.create_performance_profile(final, ours["taus"], reps=2000)
+    for name in final:
+        close(ours["profiles"][name], profiles[name], 1e-12)
+        close(ours["ci"][name], cis[name], 0.06)
+
+    ours = aggregate.probability_of_improvement(final, "policy_decorator", reps=2000)
+    point, ci = rliable({"p": (final["policy_decorator"], final["other"])}, metrics.probability_of_improvement)
+    assert ours["point"]["policy_decorator,other"] == pytest.approx(point["p"])  # ties count one half
+    close(ours["ci"]["policy_decorator,other"], ci["p"], 0.04)
