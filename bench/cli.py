@@ -274,11 +274,18 @@ def _prepare_bases(specs, given: dict[str, str]) -> dict:
 
 
 def cmd_status(args) -> int:
+    from pathlib import Path
+
+    from bench.executors import slurm_states
     from bench.results import run_table
 
     runs = run_table(args.results)
     if runs.empty:
         raise BenchError(f"no runs under {args.results}")
+    held = slurm_states(args.results)  # SLURM knows best whether a run's job is queued or running
+    if held:
+        runs["status"] = [held.get(Path(d).resolve(), s) if s != "done" else s
+                          for d, s in zip(runs.run_dir, runs.status)]
     counts = runs.status.value_counts().to_dict()
     if args.json:
         _emit_json({"counts": counts, "runs": runs.to_dict(orient="records")})

@@ -197,3 +197,21 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
             except Exception as error:  # the run's own status says what happened
                 print(f"bench: job {job.job_id} failed: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     return ids
+
+
+def slurm_states(out: str | Path) -> dict[Path, str]:
+    """{run directory: queued | running} for the runs of ``out`` that SLURM still holds (from
+    ``out/slurm_jobs.json`` and ``squeue``); empty without a manifest or without squeue."""
+    manifest = Path(out) / "slurm_jobs.json"
+    if not manifest.exists():
+        return {}
+    try:
+        jobs = json.loads(manifest.read_text())
+        listed = subprocess.run(["squeue", "-h", "-r", "-o", "%i %T"], capture_output=True, text=True, timeout=30)
+    except (OSError, json.JSONDecodeError, subprocess.TimeoutExpired):
+        return {}
+    states = dict(line.split() for line in listed.stdout.splitlines() if len(line.split()) == 2)
+    names = {"PENDING": "queued", "REQUEUED": "queued", "RUNNING": "running", "COMPLETING": "running",
+             "SUSPENDED": "queued"}
+    return {Path(job["run_dir"]).resolve(): names[states[job["job_id"]]] for job in jobs
+            if states.get(job["job_id"]) in names}

@@ -50,6 +50,8 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     assert submitted.returncode == 0, submitted.stderr
     ids = json.loads(submitted.stdout)["submitted"]
     assert len(ids) == 2
+    counts = json.loads(_bench("status", str(out), "--json").stdout)["counts"]
+    assert counts.get("queued", 0) + counts.get("running", 0) == 2  # from squeue: both jobs held by SLURM
     victim = out / "adroit/Door/sac/nobase/seed=1"
     deadline = time.time() + 240
     while not (victim / "checkpoints" / "last.pt").exists():
