@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import socket
@@ -266,3 +267,36 @@ def test_aggregates_match_rliable():
     point, ci = rliable({"p": (final["policy_decorator"], final["other"])}, metrics.probability_of_improvement)
     assert ours["point"]["policy_decorator,other"] == pytest.approx(point["p"])  # ties count one half
     close(ours["ci"]["policy_decorator,other"], ci["p"], 0.04)
+
+
+@pytest.mark.slow
+def test_a_sweep_killed_mid_way_finishes_on_rerun_with_no_run_lost_or_repeated(tmp_path):
+    """kill -9 of the whole `bench run` process group while one run is done and another is
+    part-way past a checkpoint; the same command again finishes everything, redoing nothing."""
+    tiny = ["sac.hidden=[32,32]", "sac.batch_size=64", "sac.learning_starts=200", "sac.training_freq=16",
+            "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=500",
+            "engine.checkpoint_every=500", "engine.log_every=500"]
+    out = tmp_path / "sweep"
+    command = [sys.executable, "-m", "bench.cli", "run", "--methods", "sac", "--tasks", "adroit/Door", "--seeds", "3",
+               "--steps", "1500", *[x for o in tiny for x in ("--set", o)], "--jobs", "2", "--out", str(out)]
+    runs = [out / "adroit/Door/sac/nobase" / f"seed={s}" for s in range(3)]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 600
+    while not any((r / "DONE").exists() for r in runs) and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, 9)
+    proc.wait()
+    finished = {r: (r / "DONE").stat().st_mtime for r in runs if (r / "DONE").exists()}
+    assert 1 <= len(finished) < 3, "kill before the sweep ended"
+    assert run_table(out).status.value_counts().get("killed", 0) >= 1  # the partial ones, seen as killed
+    rerun = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert rerun.returncode == 0, rerun.stderr
+    for run in runs:
+        assert (run / "DONE").exists()
+        steps = [int(float(r["env_step"])) for r in csv.DictReader(open(run / "eval.csv"))]
+        assert steps == [0, 500, 1000, 1500]  # no evaluation lost or repeated
+    for run, mtime in finished.items():
+        assert (run / "DONE").stat().st_mtime == mtime  # not run again
+        assert json.loads((run / "run.json").read_text())["resumes"] == 0
+    assert json.loads(subprocess.run([sys.executable, "-m", "bench.cli", "status", str(out), "--json"],
+                                     capture_output=True, text=True).stdout)["counts"] == {"done": 3}
