@@ -191,6 +191,15 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     atomic_write(manifest, json.dumps(previous + [{"job_id": j.job_id, "run_dir": str(s.run_dir(out))}
                                                   for j, s in zip(jobs, todo)], indent=2))
     if wait:
+        last = None
+        while not all(job.done() for job in jobs):  # one line whenever the counts change
+            held = slurm_states(out)
+            states = [held.get(s.run_dir(out).resolve()) or run_state(s.run_dir(out))[0] for s in todo]
+            line = "[sweep] " + ", ".join(f"{states.count(k)} {k}" for k in sorted(set(states)))
+            if line != last:
+                print(line, file=sys.stderr, flush=True)
+                last = line
+            time.sleep(5)
         for job in jobs:
             try:
                 job.result()

@@ -91,7 +91,7 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
         ax.set_xlabel("env steps")
         ax.set_ylabel("success rate")
         ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _shortnumber(x)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _short_number(x)))
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
@@ -103,7 +103,7 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     return fig
 
 
-def _shortnumber(value: float) -> str:
+def _short_number(value: float) -> str:
     for scale, suffix in ((1e6, "M"), (1e3, "k")):
         if abs(value) >= scale:
             return f"{value / scale:g}{suffix}"
@@ -111,7 +111,7 @@ def _shortnumber(value: float) -> str:
 
 
 def _value_label(key: str, value: float) -> str:
-    return f"α = {value:g}" if key == "alpha" else f"{key} = {_shortnumber(value)}"
+    return f"α = {value:g}" if key == "alpha" else f"{key} = {_short_number(value)}"
 
 
 COMPONENTS = ("residual", "progressive", "bounded")
@@ -182,7 +182,9 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
                 continue
             final = cell.iloc[:, -1].to_numpy()
             x = i - 0.4 + width * (j + 0.5)
-            xs.append(x), means.append(final.mean()), stds.append(final.std())
+            xs.append(x)
+            means.append(final.mean())
+            stds.append(final.std())
             dot_x += list(x + rng.uniform(-width * 0.25, width * 0.25, len(final)))
             dot_y += list(final)
         if xs:
