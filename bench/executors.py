@@ -37,9 +37,45 @@ def _threads_per_job(jobs: int) -> int:
     return max(1, (os.cpu_count() or 1) // jobs)
 
 
-def _train_command(spec: RunSpec, out: Path, base_ckpt: str | None) -> list[str]:
+def _train_command(spec: RunSpec, out: Path, base_ckpt: str | None, code: str | None = None) -> list[str]:
+    """``bench train`` for ``spec``; with ``code``, importing bench from that snapshot."""
     args = spec.train_args(out) + (["--base-ckpt", base_ckpt] if base_ckpt else [])
-    return [sys.executable, "-m", "bench.cli", *args]
+    if code is None:
+        return [sys.executable, "-m", "bench.cli", *args]
+    entry = f"import sys; sys.path.insert(0, {code!r}); from bench.cli import main; sys.exit(main(sys.argv[1:]))"
+    return [sys.executable, "-c", entry, *args]
+
+
+CODE_PACKAGES = ("bench", "methods", "tasks")
+
+
+def snapshot_code(out: Path) -> Path:
+    """A frozen copy of the code under ``out/.submitit/code/<hash>/`` with the git state at
+    submission: queued and requeued jobs run what was submitted, not what the tree holds when
+    they start (submitit pitfall: code is imported by reference)."""
+    import hashlib
+    import shutil
+    import tempfile
+
+    from methods.online import SNAPSHOT_FILE, git_state
+
+    root = Path(__file__).resolve().parents[1]
+    files = sorted(p for pkg in CODE_PACKAGES for p in (root / pkg).rglob("*.py"))
+    digest = hashlib.sha1(b"".join(str(p.relative_to(root)).encode() + p.read_bytes() for p in files)).hexdigest()
+    target = out / ".submitit" / "code" / digest[:12]
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=target.parent))
+    for path in files:
+        (staging / path.relative_to(root)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, staging / path.relative_to(root))
+    (staging / SNAPSHOT_FILE).write_text(json.dumps(git_state(root)))
+    try:
+        staging.rename(target)
+    except OSError:  # another submission made the same snapshot first
+        shutil.rmtree(staging, ignore_errors=True)
+    return target
 
 
 @dataclass
@@ -129,11 +165,11 @@ def _last_line(path: Path) -> str | None:
 class TrainJob:
     """One run as a submitit job; on timeout or preemption it is requeued and resumes."""
 
-    def __init__(self, spec: RunSpec, out: str, base_ckpt: str | None):
-        self.spec, self.out, self.base_ckpt = spec, out, base_ckpt
+    def __init__(self, spec: RunSpec, out: str, base_ckpt: str | None, code: str | None = None):
+        self.spec, self.out, self.base_ckpt, self.code = spec, out, base_ckpt, code
 
     def __call__(self) -> dict:
-        command = _train_command(self.spec, Path(self.out), self.base_ckpt)
+        command = _train_command(self.spec, Path(self.out), self.base_ckpt, self.code)
         proc = subprocess.run(command, capture_output=True, text=True)
         status, error = run_state(self.spec.run_dir(self.out))
         if proc.returncode != 0 and status != "done":
@@ -144,7 +180,7 @@ class TrainJob:
     def checkpoint(self, *args, **kwargs):
         import submitit
 
-        return submitit.helpers.DelayedSubmission(TrainJob(self.spec, self.out, self.base_ckpt))
+        return submitit.helpers.DelayedSubmission(TrainJob(self.spec, self.out, self.base_ckpt, self.code))
 
 
 @dataclass
@@ -182,7 +218,8 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     if options.qos:
         params["slurm_qos"] = options.qos
     executor.update_parameters(**params)
-    jobs = executor.submit_array([TrainJob(s, str(out), base_ckpts.get((s.task, s.base))) for s in todo])
+    code = str(snapshot_code(out))
+    jobs = executor.submit_array([TrainJob(s, str(out), base_ckpts.get((s.task, s.base)), code) for s in todo])
     ids = [job.job_id for job in jobs]
     manifest = out / "slurm_jobs.json"
     previous = json.loads(manifest.read_text()) if manifest.exists() else []

@@ -106,26 +106,37 @@ def default_run_dir(config: RunConfig, overrides: list[str] | None, root: str | 
     return Path(root) / config.task / config.method_name / variant / f"seed={config.seed}"
 
 
-def provenance(seed: int) -> dict:
-    root = Path(__file__).resolve().parents[1]
-
+def git_state(root: Path) -> dict:
+    """Commit, dirty flag and hash of the uncommitted diff of the code at ``root``."""
     def git(*args):
         try:
             return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"git_commit": git("rev-parse", "HEAD") or None, "git_dirty": bool(status),
+            "git_diff_sha1": hashlib.sha1(git("diff", "HEAD").encode()).hexdigest() if status else None}
+
+
+SNAPSHOT_FILE = "snapshot.json"  # in a code snapshot (SLURM jobs): the git state at submission
+
+
+def provenance(seed: int) -> dict:
+    root = Path(__file__).resolve().parents[1]
+    snapshot = root / SNAPSHOT_FILE
+    code = ({**json.loads(snapshot.read_text()), "code_snapshot": str(root)} if snapshot.exists()
+            else git_state(root))
     versions = {}
     for name in PACKAGES:
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {"git_commit": git("rev-parse", "HEAD") or None, "git_dirty": bool(status),
-            "git_diff_sha1": hashlib.sha1(git("diff", "HEAD").encode()).hexdigest() if status else None,
-            "packages": versions, "python": platform.python_version(), "host": socket.gethostname(),
-            "platform": platform.platform(), "torch_threads": torch.get_num_threads(), "seed": seed}
+    slurm = {k.lower(): os.environ[k] for k in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID")
+             if k in os.environ}
+    return {**code, "packages": versions, "python": platform.python_version(), "host": socket.gethostname(),
+            "platform": platform.platform(), "torch_threads": torch.get_num_threads(), "seed": seed, **slurm}
 
 
 def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",

@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -68,6 +69,13 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
         time.sleep(1)
     info = json.loads((victim / "run.json").read_text())
     assert info["status"] == "done" and info["resumes"] >= 1
+    # jobs run the code frozen at submission, and record it and their job id
+    code = Path(info["provenance"]["code_snapshot"])
+    assert code.parent == out / ".submitit" / "code" and (code / "bench" / "cli.py").exists()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).parent).stdout.strip()
+    assert info["provenance"]["git_commit"] == (head or None)
+    assert info["provenance"]["slurm_array_job_id"] == ids[1].split("_")[0]
     status = _bench("status", str(out), "--json")
     assert json.loads(status.stdout)["counts"] == {"done": 2}
     # the requeued run equals an uninterrupted local run of the same spec
