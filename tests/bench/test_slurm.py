@@ -71,7 +71,7 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     assert info["status"] == "done" and info["resumes"] >= 1
     # jobs run the code frozen at submission, and record it and their job id
     code = Path(info["provenance"]["code_snapshot"])
-    assert code.parent == out / ".submitit" / "code" and (code / "bench" / "cli.py").exists()
+    assert code.parent == (out / ".submitit" / "code").resolve() and (code / "bench" / "cli.py").exists()
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                           cwd=Path(__file__).parent).stdout.strip()
     assert info["provenance"]["git_commit"] == (head or None)
