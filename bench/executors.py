@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.results import is_live
 from bench.sweep import RunSpec
 from tasks.errors import BenchError
 
@@ -100,8 +102,11 @@ class LocalPool:
         self.progress = sys.stderr.isatty() if progress is None else progress
 
     def run(self, specs: list[RunSpec], out: Path, base_ckpts: dict[tuple[str, str], str]) -> list[Outcome]:
-        todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done"]
-        outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo]
+        busy = [s for s in specs if is_live(s.run_dir(out))]  # another sweep's process is on it
+        for spec in busy:
+            print(f"[sweep] skipped, running in another process: {spec.label}", file=sys.stderr)
+        todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done" and s not in busy]
+        outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo and s not in busy]
         running: dict[subprocess.Popen, tuple[RunSpec, float]] = {}
         env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads))
         start = time.perf_counter()
@@ -167,10 +172,11 @@ class TrainJob:
 
     def __init__(self, spec: RunSpec, out: str, base_ckpt: str | None, code: str | None = None):
         self.spec, self.out, self.base_ckpt, self.code = spec, out, base_ckpt, code
+        self.cwd = os.getcwd()
 
     def __call__(self) -> dict:
         command = _train_command(self.spec, Path(self.out), self.base_ckpt, self.code)
-        proc = subprocess.run(command, capture_output=True, text=True)
+        proc = subprocess.run(command, capture_output=True, text=True, cwd=self.cwd)
         status, error = run_state(self.spec.run_dir(self.out))
         if proc.returncode != 0 and status != "done":
             last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "bench train failed"
@@ -180,7 +186,7 @@ class TrainJob:
     def checkpoint(self, *args, **kwargs):
         import submitit
 
-        return submitit.helpers.DelayedSubmission(TrainJob(self.spec, self.out, self.base_ckpt, self.code))
+        return submitit.helpers.DelayedSubmission(self)
 
 
 @dataclass
@@ -201,14 +207,18 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     """Submit the runs not yet done as one job array; returns the job ids (waits if asked)."""
     import submitit
 
-    todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done"]
+    held = slurm_states(out)  # a run SLURM already holds is not submitted twice
+    todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done" and s.run_dir(out).resolve() not in held]
     if not todo:
         return []
+    # The job process starts in the code snapshot, so unpickling the job imports the submitted
+    # code; the run itself goes back to the submission directory (relative paths keep working).
+    code = str(snapshot_code(out))
     executor = submitit.AutoExecutor(folder=str(out / ".submitit" / "%j"), cluster="slurm",
                                      slurm_max_num_timeout=options.max_requeues)
     params = dict(name=f"bench-{out.name}", timeout_min=int(options.time_min), cpus_per_task=options.cpus,
                   mem_gb=options.mem_gb, slurm_array_parallelism=options.parallelism,
-                  slurm_setup=[f"export OMP_NUM_THREADS={options.cpus}"])
+                  slurm_setup=[f"export OMP_NUM_THREADS={options.cpus}", f"cd {shlex.quote(code)}"])
     if options.gpus:
         params["gpus_per_node"] = options.gpus
     if options.partition:
@@ -218,7 +228,6 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     if options.qos:
         params["slurm_qos"] = options.qos
     executor.update_parameters(**params)
-    code = str(snapshot_code(out))
     jobs = executor.submit_array([TrainJob(s, str(out), base_ckpts.get((s.task, s.base)), code) for s in todo])
     ids = [job.job_id for job in jobs]
     manifest = out / "slurm_jobs.json"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import socket
 import sys
 import time
@@ -107,15 +108,27 @@ def _running_or_not(info: dict, run_dir: Path) -> str:
     Rerunning the sweep resumes either."""
     pid, host = info.get("pid"), info.get("provenance", {}).get("host")
     if pid and host == socket.gethostname():
-        return "running" if _is_bench_process(int(pid)) else "killed"
+        return "running" if _is_bench_process(int(pid), run_dir) else "killed"
     return "stale" if time.time() - _last_write(run_dir) > STALE_SECONDS else "running"
 
 
-def _is_bench_process(pid: int) -> bool:
+def is_live(run_dir: Path) -> bool:
+    """Whether a process on this host is running this run now."""
     try:
-        return b"bench" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        info = json.loads((run_dir / "run.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return (info.get("status") == "running" and info.get("provenance", {}).get("host") == socket.gethostname()
+            and bool(info.get("pid")) and _is_bench_process(int(info["pid"]), run_dir))
+
+
+def _is_bench_process(pid: int, run_dir: Path) -> bool:
+    """Whether ``pid`` is a bench process working on ``run_dir`` (its --out names it)."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return False
+    return pid != os.getpid() and b"bench" in cmdline and "/".join(run_dir.parts[-3:]).encode() in cmdline
 
 
 def _last_write(run_dir: Path) -> float:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from bench.executors import LocalPool, run_state
-from bench.results import align, load_results, run_table
+from bench.results import align, is_live, load_results, run_table
 from bench.sweep import ablation_points, expand
 from bench.tables import render, summary
 from tasks.errors import BenchError
@@ -132,12 +132,14 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     # on this host the run's process is checked: a pid that is not a bench process is a killed run
     info_path = tmp_path / "adroit/Door/policy_decorator/bet/seed=3/run.json"
     info = json.loads(info_path.read_text())
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "bench", "train"])
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "bench", "train", "--out",
+                             str(tmp_path / "adroit/Door/policy_decorator/bet/seed=3")])
     info_path.write_text(json.dumps({**info, "pid": proc.pid, "provenance": {"host": socket.gethostname()}}))
     assert set(run_table(tmp_path).status) == {"done", "running"}
+    assert is_live(info_path.parent)  # a sweep started now would not run it a second time
     proc.kill()
     proc.wait()
-    assert set(run_table(tmp_path).status) == {"done", "killed"}
+    assert set(run_table(tmp_path).status) == {"done", "killed"} and not is_live(info_path.parent)
 
 
 def test_empty_or_partial_results_give_a_clear_message(tmp_path):
