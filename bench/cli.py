@@ -13,6 +13,7 @@ import signal
 import sys
 from collections.abc import Callable
 
+from bench.sweep import ABLATIONS
 from tasks.errors import BenchError
 
 
@@ -392,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
     p.add_argument("--base", default="bet", help="base architecture for methods that use one (default bet)")
     p.add_argument("--profile", default="quick", choices=["quick", "paper"])
-    p.add_argument("--ablation", default=None, choices=["components", "alpha", "H", "actor_input", "critic_input"])
+    p.add_argument("--ablation", default=None, choices=list(ABLATIONS))
     p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
     p.add_argument("--demos", action="append", default=[], metavar="[TASK=]PATH",

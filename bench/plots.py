@@ -5,6 +5,8 @@
 - ``final``: final success per task and method, bars with every seed as a dot;
 - ``ablation_<param>``: for a method run over a numeric grid of one parameter (``--ablation
   alpha`` or ``H``), success curves per value, as in the paper's alpha and H figures;
+- ``ablation_H_alpha``: for a 2-D grid (``--ablation alpha_H``), heatmaps of final success per
+  task, each cell with its seed count;
 - ``ablation``: final success per variant, for the other ablations (components, actor and
   critic inputs);
 - ``aggregate``, ``iqm_curve``, ``profile``, ``improvement``: rliable aggregates over tasks
@@ -59,6 +61,15 @@ def _colors(labels: list[str]) -> dict[str, tuple]:
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
+def _cell(curves: pd.DataFrame, task: str, method: str, variant: str) -> pd.DataFrame | None:
+    """The seeds x steps curves of one (task, method, variant), or None if it has none."""
+    try:
+        cell = curves.xs((task, method, variant), level=["task", "method", "variant"]).dropna(axis=1, how="all")
+    except KeyError:
+        return None
+    return cell if cell.size else None
+
+
 def curves_figure(curves: pd.DataFrame, out: Path) -> list[Path]:
     return _save(build_curves(curves), out, "curves")
 
@@ -76,9 +87,8 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     for ax, task in zip(axes.flat, tasks):
         task_rows = curves.xs(task, level="task")
         for method, variant, label in algos:
-            try:
-                cell = task_rows.xs((method, variant), level=["method", "variant"]).dropna(axis=1, how="all")
-            except KeyError:
+            cell = _cell(curves, task, method, variant)
+            if cell is None:
                 continue
             steps = np.asarray(cell.columns, dtype=float)
             mean, std = cell.mean().to_numpy(), cell.std(ddof=0).to_numpy()
@@ -144,10 +154,14 @@ def build_ablations(curves: pd.DataFrame) -> list[tuple[str, object]]:
         for keys, variants in families.items():
             if len(variants) < 2:
                 continue
-            values = [number(variant_params(v)[keys[0]]) for v in variants] if len(keys) == 1 else [None]
-            if None in values:
+            numeric = all(number(variant_params(v)[k]) is not None for v in variants for k in keys)
+            if numeric and len(keys) == 2:
+                figures.append((f"ablation_{keys[0]}_{keys[1]}", build_heatmap(curves, method, variants, keys)))
+                continue
+            if not numeric or len(keys) != 1:
                 bars += [(method, v) for v in variants]
                 continue
+            values = [number(variant_params(v)[keys[0]]) for v in variants]
             ordered = sorted(zip(values, variants))
             cmap = plt.get_cmap("viridis")
             algos = [(method, v, _value_label(keys[0], x)) for x, v in ordered]
@@ -158,6 +172,38 @@ def build_ablations(curves: pd.DataFrame) -> list[tuple[str, object]]:
         keep = pd.MultiIndex.from_frame(curves.index.to_frame(index=False)[["method", "variant"]]).isin(bars)
         figures.append(("ablation", build_final(curves[keep], by_variant=True)))
     return figures
+
+
+def build_heatmap(curves: pd.DataFrame, method: str, variants: list[str], keys: tuple[str, str]):
+    """Final success over a 2-D grid (x: ``keys[0]``, y: ``keys[1]``), one panel per task, each
+    cell annotated with its mean and seed count."""
+    tasks = sorted(curves.index.get_level_values("task").unique())
+    points = {v: tuple(number(variant_params(v)[k]) for k in keys) for v in variants}
+    xs, ys = (sorted({p[i] for p in points.values()}) for i in (0, 1))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(0.75 * len(xs) * len(tasks) + 2.5, 0.55 * len(ys) + 1.6),
+                             squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        grid = np.full((len(ys), len(xs)), np.nan)
+        seeds = np.zeros_like(grid, dtype=int)
+        for variant, (x, y) in points.items():
+            cell = _cell(curves, task, method, variant)
+            if cell is None:
+                continue
+            grid[ys.index(y), xs.index(x)] = cell.iloc[:, -1].mean()
+            seeds[ys.index(y), xs.index(x)] = len(cell)
+        image = ax.imshow(grid, vmin=0, vmax=1, cmap="viridis", origin="lower", aspect="auto")
+        for (i, j), value in np.ndenumerate(grid):
+            if value == value:
+                ax.text(j, i, f"{value:.2f}\nn={seeds[i, j]}", ha="center", va="center", fontsize=7,
+                        color="k" if value > 0.6 else "w")
+        ax.set_xticks(range(len(xs)), [_short_number(x) for x in xs])
+        ax.set_yticks(range(len(ys)), [f"{y:g}" for y in ys])
+        ax.set_xlabel(keys[0])
+        ax.set_title(task, fontsize=11)
+    axes.flat[0].set_ylabel(keys[1])
+    fig.colorbar(image, ax=list(axes.flat), label="final success rate", shrink=0.9)
+    fig.suptitle(f"{method}: final success over {keys[1]} x {keys[0]}", fontsize=12, y=1.02)
+    return fig
 
 
 def final_figure(curves: pd.DataFrame, out: Path) -> list[Path]:
@@ -171,14 +217,15 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
         algos = [(m, v, _variant_label(m, v)) for m, v, _ in algos]
     colors = _colors([a[2] for a in algos])
     width = 0.8 / len(algos)
-    fig, ax = plt.subplots(figsize=(min(22.0, max(5.0, len(tasks) * (0.2 * len(algos) + 0.4) + 1)), 3.6))
+    legend_inches = 0.6 + 0.075 * max(len(a[2]) for a in algos)
+    fig, ax = plt.subplots(figsize=(min(24.0, max(3.0, len(tasks) * (0.22 * len(algos) + 0.5)) + legend_inches), 3.6),
+                           layout="constrained")
     rng = np.random.default_rng(0)
     for j, (method, variant, label) in enumerate(algos):
         xs, means, stds, dot_x, dot_y = [], [], [], [], []  # one bar and one scatter call per method
         for i, task in enumerate(tasks):
-            try:
-                cell = curves.xs((task, method, variant), level=["task", "method", "variant"]).dropna(axis=1, how="all")
-            except KeyError:
+            cell = _cell(curves, task, method, variant)
+            if cell is None:
                 continue
             final = cell.iloc[:, -1].to_numpy()
             x = i - 0.4 + width * (j + 0.5)
@@ -195,7 +242,6 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
     ax.set_ylabel("final success rate")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
-    fig.tight_layout()
     return fig
 
 

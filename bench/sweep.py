@@ -16,7 +16,7 @@ from tasks.errors import BenchError
 
 ALPHA_GRID = (0.01, 0.03, 0.1, 0.3, 0.5)
 H_GRID = (0, 30_000, 100_000, 300_000, 1_000_000)
-ABLATIONS = ("components", "alpha", "H", "actor_input", "critic_input")
+ABLATIONS = ("components", "alpha", "H", "alpha_H", "actor_input", "critic_input")
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,8 @@ def ablation_points(kind: str) -> list[tuple[str, tuple[str, ...]]]:
         return [(f"alpha={a}", (f"method.alpha={a}",)) for a in ALPHA_GRID]
     if kind == "H":
         return [(f"H={h}", (f"method.H={h}",)) for h in H_GRID]
+    if kind == "alpha_H":  # the full grid, for heatmaps of final success per task
+        return [(f"alpha={a}-H={h}", (f"method.alpha={a}", f"method.H={h}")) for a in ALPHA_GRID for h in H_GRID]
     if kind == "actor_input":
         return [(f"actor_input={v}", (f"method.actor_input={v}",)) for v in ("obs", "obs+base_action")]
     if kind == "critic_input":

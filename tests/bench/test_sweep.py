@@ -135,6 +135,10 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "bench", "train", "--out",
                              str(tmp_path / "adroit/Door/policy_decorator/bet/seed=3")])
     info_path.write_text(json.dumps({**info, "pid": proc.pid, "provenance": {"host": socket.gethostname()}}))
+    deadline = time.time() + 20
+    while str(info_path.parent).encode() not in Path(f"/proc/{proc.pid}/cmdline").read_bytes():
+        assert time.time() < deadline  # the child has not exec'd yet
+        time.sleep(0.01)
     assert set(run_table(tmp_path).status) == {"done", "running"}
     assert is_live(info_path.parent)  # a sweep started now would not run it a second time
     proc.kill()
@@ -212,8 +216,18 @@ def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_
             for seed in range(2):
                 write_run(tmp_path / task / "policy_decorator" / variant / f"seed={seed}", task,
                           "policy_decorator", seed, np.array([0.4, 0.5, 0.4 + 0.01 * v]), steps)
+    grid = [f"bet-{suffix}" for suffix, _ in ablation_points("alpha_H")]
+    for i, variant in enumerate(grid):  # the 2-D grid: final success i / 100 at point i
+        for seed in range(2):
+            write_run(tmp_path / "adroit/Door/policy_decorator" / variant / f"seed={seed}", "adroit/Door",
+                      "policy_decorator", seed, np.array([0.4, 0.5, i / 100]), steps)
     figures = dict(build_ablations(align(load_results(tmp_path), warn=lambda *a, **k: None)))
-    assert set(figures) == {"ablation_alpha", "ablation_H", "ablation"}
+    assert set(figures) == {"ablation_alpha", "ablation_H", "ablation", "ablation_H_alpha"}
+    heat = figures["ablation_H_alpha"].axes[0]  # adroit/Door: rows alpha, columns H
+    cells = np.asarray(heat.images[0].get_array())
+    assert cells.shape == (len(ALPHA_GRID), len(H_GRID))
+    assert np.allclose(cells, np.arange(25).reshape(5, 5) / 100)  # alpha-major, as the grid was written
+    assert sum("n=2" in t.get_text() for t in heat.texts) == 25
     alpha = figures["ablation_alpha"]
     assert sum(ax.axison for ax in alpha.axes) == 2  # one panel per task
     labels = alpha.axes[0].get_legend_handles_labels()[1]
