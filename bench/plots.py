@@ -23,6 +23,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
@@ -275,15 +276,17 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     fig, ax = plt.subplots(figsize=(5, 3.5))
     plot_utils.plot_performance_profiles(prof["profiles"], prof["taus"], performance_profile_cis=prof["ci"],
                                          colors=colors, xlabel=r"final success rate $\tau$", ax=ax)
-    ax.legend(names, fontsize=8, frameon=False)
+    ax.legend([Line2D([], [], color=colors[n], lw=2) for n in names], names, fontsize=8, frameon=False)
     paths += _save(fig, out, "profile")
 
     reference = next((n for n in names if n.split("/")[0] == REFERENCE), None)
     if reference is not None and len(names) > 1:
         poi = aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir)
-        fig = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
-                                                         figsize=(4.5, 0.6 + 0.5 * len(poi["point"])))
-        paths += _save(fig if hasattr(fig, "savefig") else fig.figure, out, "improvement")
+        ax = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
+                                                        figsize=(4.5, 0.6 + 0.5 * len(poi["point"])))
+        ax.set_xlim(0.0, 1.0)  # the whole probability range, with 0.5 (no improvement) in the middle
+        ax.axvline(0.5, ls="--", color="0.5", lw=1)
+        paths += _save(ax.figure, out, "improvement")
     return paths
 
 
