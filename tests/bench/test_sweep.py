@@ -298,8 +298,13 @@ def test_a_sweep_killed_mid_way_finishes_on_rerun_with_no_run_lost_or_repeated(t
     runs = [out / "adroit/Door/sac/nobase" / f"seed={s}" for s in range(3)]
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 600
-    while not any((r / "DONE").exists() for r in runs) and time.time() < deadline:
-        time.sleep(0.05)
+    def done(r):
+        return (r / "DONE").exists()
+
+    while not (any(done(r) for r in runs) and any((r / "checkpoints/last.pt").exists() and not done(r)
+                                                  for r in runs)):
+        assert time.time() < deadline, "never one run done while another was part-way"
+        time.sleep(0.02)
     os.killpg(proc.pid, 9)
     proc.wait()
     finished = {r: (r / "DONE").stat().st_mtime for r in runs if (r / "DONE").exists()}
