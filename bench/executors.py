@@ -236,21 +236,22 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
 
     atomic_write(manifest, json.dumps(previous + [{"job_id": j.job_id, "run_dir": str(s.run_dir(out))}
                                                   for j, s in zip(jobs, todo)], indent=2))
-    if wait:
+    if wait:  # squeue, not submitit's watcher: it needs sacct, which small clusters lack
         last = None
-        while not all(job.done() for job in jobs):  # one line whenever the counts change
+        while True:
             held = slurm_states(out)
             states = [held.get(s.run_dir(out).resolve()) or run_state(s.run_dir(out))[0] for s in todo]
             line = "[sweep] " + ", ".join(f"{states.count(k)} {k}" for k in sorted(set(states)))
-            if line != last:
+            if line != last:  # one line whenever the counts change
                 print(line, file=sys.stderr, flush=True)
                 last = line
+            if not held:
+                break
             time.sleep(5)
-        for job in jobs:
-            try:
-                job.result()
-            except Exception as error:  # the run's own status says what happened
-                print(f"bench: job {job.job_id} failed: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
+        for spec in todo:
+            status, error = run_state(spec.run_dir(out))
+            if status != "done":
+                print(f"bench: {spec.label}: {status}" + (f" ({error})" if error else ""), file=sys.stderr)
     return ids
 
 

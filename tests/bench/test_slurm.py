@@ -83,3 +83,14 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
                    "--out", str(tmp_path / "local"), "--json", timeout=900)
     assert local.returncode == 0, local.stderr
     assert _evals(victim) == _evals(tmp_path / "local")
+
+
+def test_wait_blocks_until_the_runs_finish(tmp_path):
+    out = tmp_path / "sweep"
+    sets = [x for o in TINY for x in ("--set", o)]
+    done = _bench("run", "--methods", "sac", "--tasks", "adroit/Door", "--seeds", "1", "--steps", "1000", *sets,
+                  "--executor", "slurm", "--cpus-per-run", "1", "--mem-gb", "2", "--time-min", "10", "--wait",
+                  "--out", str(out), timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert (out / "adroit/Door/sac/nobase/seed=0" / "DONE").exists()  # finished before --wait returned
+    assert "[sweep] 1 done" in done.stderr and "sacct" not in done.stderr
