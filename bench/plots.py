@@ -11,7 +11,8 @@
   critic inputs);
 - ``aggregate``, ``iqm_curve``, ``profile``, ``improvement``: rliable aggregates over tasks
   (IQM / mean / median / optimality gap with 95% CIs, IQM vs steps, performance profile,
-  probability that Policy Decorator improves on each other method).
+  probability that Policy Decorator improves on each other method); ``aggregate_<suite>``
+  the same intervals per suite (ManiSkill, Adroit) when a sweep spans several.
 """
 
 from __future__ import annotations
@@ -246,6 +247,19 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
     return fig
 
 
+def _intervals_figure(final: dict, names: list[str], colors: dict, title: str, reps: int, cache_dir: Path):
+    from rliable import plot_utils
+
+    est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
+    fig, _ = plot_utils.plot_interval_estimates(est["point"], est["ci"], metric_names=["IQM", "Mean", "Median",
+                                                "Optimality gap"], algorithms=names, colors=colors,
+                                                xlabel="final success rate", subfigure_width=3.2,
+                                                row_height=0.5, xlabel_y_coordinate=-0.9 / len(names))
+    fig.suptitle(f"{title}, final success, 95% stratified bootstrap CIs", y=1 + 0.8 / len(names),
+                 fontsize=11)  # offsets in figure fractions: the figure is 0.5 inch per algorithm tall
+    return fig
+
+
 def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000) -> list[Path]:
     from rliable import plot_utils
 
@@ -254,15 +268,13 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     names = sorted(final, key=lambda n: (n.split("/")[0] != REFERENCE, n))
     palette = _colors([label for _, _, label in _algorithms(curves)])
     colors = {n: palette.get(n, palette.get(n.replace("/", " (") + ")", "0.5")) for n in names}
-    paths = []
-    est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
-    fig, _ = plot_utils.plot_interval_estimates(est["point"], est["ci"], metric_names=["IQM", "Mean", "Median",
-                                                "Optimality gap"], algorithms=names, colors=colors,
-                                                xlabel="final success rate", subfigure_width=3.2,
-                                                row_height=0.5, xlabel_y_coordinate=-0.9 / len(names))
-    fig.suptitle(f"{len(tasks)} tasks, final success, 95% stratified bootstrap CIs", y=1 + 0.8 / len(names),
-                 fontsize=11)  # offsets in figure fractions: the figure is 0.5 inch per algorithm tall
-    paths += _save(fig, out, "aggregate")
+    paths = _save(_intervals_figure(final, names, colors, f"{len(tasks)} tasks", reps, cache_dir), out, "aggregate")
+    suites = sorted({t.split("/")[0] for t in tasks})
+    for suite in suites if len(suites) > 1 else []:  # per benchmark suite too, as the paper reports
+        columns = [i for i, t in enumerate(tasks) if t.startswith(suite + "/")]
+        per_suite = {n: scores[:, columns] for n, scores in final.items()}
+        paths += _save(_intervals_figure(per_suite, names, colors, f"{suite}, {len(columns)} tasks", reps, cache_dir),
+                       out, f"aggregate_{suite}")
 
     curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)
     fig, ax = plt.subplots(figsize=(5, 3.5))

@@ -180,7 +180,8 @@ def test_plots_have_one_panel_per_task_and_are_written(tmp_path):
     paths = make_figures(table, tmp_path / "fig", cache_dir=tmp_path / "cache", reps=200,
                          warn=lambda *a, **k: None)
     names = {p.name for p in paths}
-    for stem in ("curves", "final", "aggregate", "iqm_curve", "profile", "improvement"):
+    for stem in ("curves", "final", "aggregate", "aggregate_adroit", "aggregate_maniskill", "iqm_curve", "profile",
+                 "improvement"):
         assert {f"{stem}.png", f"{stem}.pdf"} <= names
     assert all(p.stat().st_size > 1000 for p in paths)
 
