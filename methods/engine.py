@@ -216,12 +216,15 @@ class Engine:
         self.seconds["update"] += time.perf_counter() - start
 
     def _cut_episodes(self) -> None:
-        """End every training episode in progress as a truncation and start the next ones.
+        """End every training episode in progress as a truncation and start the next ones in
+        renewed envs.
 
         The transitions already stored stay as they are: not terminated, with the true s' and
         the base action there, which is what a truncation bootstraps from."""
         done = torch.ones(self.env.num_envs, dtype=torch.bool)
         final_obs = self.obs
+        for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
+            env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))
         self.method.after_decision(self.obs, final_obs, done)
 

@@ -14,6 +14,8 @@ the same seed gives the same episodes regardless of how the envs are stepped.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from dataclasses import asdict, dataclass
 
 import gymnasium as gym
@@ -117,9 +119,11 @@ class VecTaskEnv:
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
     """
 
-    def __init__(self, spec: TaskSpec, envs: list[SparseSuccessEnv], seed: int):
+    def __init__(self, spec: TaskSpec, envs: list[SparseSuccessEnv], seed: int,
+                 make: Callable[[], SparseSuccessEnv] | None = None):
         self.spec = spec
         self.envs = envs
+        self._make = make
         self.seed = seed
         self.num_envs = len(envs)
         self.obs_dim = spec.obs_dim
@@ -191,6 +195,17 @@ class VecTaskEnv:
             self._reset_one(i)
         return torch.from_numpy(self._obs.copy())
 
+    def renew(self) -> None:
+        """Replace every env by a freshly built one (episode counters and seeds are kept). A
+        reused simulator carries internal state across ``reset(seed)`` (measured on ManiSkill:
+        float-level drift against a fresh one), so the engine renews its envs at every
+        checkpoint and an uninterrupted run continues exactly as a resumed one does."""
+        if self._make is None:
+            return
+        for i, env in enumerate(self.envs):
+            env.close()
+            self.envs[i] = self._make()
+
     def state_dict(self) -> dict:
         """Episode counters and the seeds of the episodes running now, enough to continue the
         seed sequence after a restart (``reset_envs(range(N), current_seeds)`` restarts them)."""
@@ -235,5 +250,7 @@ def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_su
     if num_envs < 1:
         raise BenchError(f"num_envs must be >= 1, got {num_envs}")
     spec = get_task(task) if isinstance(task, str) else task
-    envs = [make_env(spec, terminate_on_success, model_split) for _ in range(num_envs)]
-    return VecTaskEnv(spec, envs, seed)
+    def make() -> SparseSuccessEnv:
+        return make_env(spec, terminate_on_success, model_split)
+
+    return VecTaskEnv(spec, [make() for _ in range(num_envs)], seed, make)

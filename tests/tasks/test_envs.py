@@ -29,6 +29,20 @@ def test_task_resets_deterministically_and_steps(task_id):
 
 
 @pytest.mark.parametrize("task_id", ["adroit/Door", "maniskill/StackCube"])
+def test_renew_gives_fresh_envs_that_continue_the_seed_sequence(task_id):
+    with make_vec_env(task_id, num_envs=2, seed=3) as env, make_vec_env(task_id, num_envs=2, seed=3) as twin:
+        env.reset()
+        env.step(torch.zeros(2, env.act_dim))
+        before = [id(e) for e in env.envs]
+        counts = list(env.episode_counts)
+        env.renew()
+        assert all(id(e) != b for e, b in zip(env.envs, before)) and env.episode_counts == counts
+        obs = env.restart([0, 1])  # the next seeds of the sequence, in the new simulators
+        twin.load_state_dict({**env.state_dict()})
+        assert torch.equal(obs, twin.reset_envs([0, 1], env.current_seeds))
+
+
+@pytest.mark.parametrize("task_id", ["adroit/Door", "maniskill/StackCube"])
 def test_episode_truncates_at_horizon_and_reports_both_successes(task_id):
     with make_vec_env(task_id, num_envs=1, seed=0) as env:
         env.reset()
