@@ -206,10 +206,7 @@ def cmd_run(args) -> int:
     from bench.sweep import expand
     from methods.engine import atomic_write
 
-    demos = {}
-    for item in args.demos:
-        task, sep, path = item.rpartition("=")
-        demos[task if sep else "*"] = path
+    demos = _task_paths(args.demos, "--demos", default="*")
     specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
                             ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
                             plugins=args.plugin)
@@ -228,13 +225,7 @@ def cmd_run(args) -> int:
     earlier = json.loads(manifest.read_text()).get("runs", []) if manifest.exists() else []
     runs = [r for r in earlier if r not in runs] + runs
     atomic_write(manifest, json.dumps({"argv": sys.argv[1:], "skipped": skipped, "runs": runs}, indent=2))
-    given = {}
-    for item in args.base_ckpt:
-        task, sep, path = item.rpartition("=")
-        if not sep:
-            raise BenchError(f"--base-ckpt expects TASK=PATH, got {item!r}")
-        given[task] = path
-    base_ckpts = _prepare_bases(specs, given)
+    base_ckpts = _prepare_bases(specs, _task_paths(args.base_ckpt, "--base-ckpt"))
     if args.executor == "slurm":
         options = SlurmOptions(partition=args.partition, time_min=args.time_min, cpus=args.cpus_per_run,
                                gpus=args.gpus, mem_gb=args.mem_gb, parallelism=args.array_parallelism,
@@ -256,6 +247,17 @@ def cmd_run(args) -> int:
     else:
         print(f"results in {out}: `bench plot {out}` and `bench table {out}`")
     return 1 if failed else 0
+
+
+def _task_paths(items: list[str], flag: str, default: str | None = None) -> dict[str, str]:
+    """``TASK=PATH`` items as {task: path}; a bare PATH goes under ``default`` when one is allowed."""
+    paths = {}
+    for item in items:
+        task, sep, path = item.rpartition("=")
+        if not sep and default is None:
+            raise BenchError(f"{flag} expects TASK=PATH, got {item!r}")
+        paths[task if sep else default] = path
+    return paths
 
 
 def _prepare_bases(specs, given: dict[str, str]) -> dict:

@@ -16,23 +16,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.results import is_live
+from bench.results import is_live, run_state
 from bench.sweep import RunSpec
 from tasks.errors import BenchError
-
-
-def run_state(run_dir: Path) -> tuple[str, str | None]:
-    """(pending | running | done | failed | interrupted, error) from a run directory."""
-    if (run_dir / "DONE").exists():
-        return "done", None
-    info_path = run_dir / "run.json"
-    if not info_path.exists():
-        return "pending", None
-    try:
-        info = json.loads(info_path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return "pending", None
-    return info.get("status", "pending"), info.get("error")
 
 
 def _threads_per_job(jobs: int) -> int:

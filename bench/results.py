@@ -59,9 +59,8 @@ def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
     names that has not started yet; each eval.csv is read once."""
     runs = []
     for run_dir in find_runs(root):
-        try:
-            info = json.loads((run_dir / "run.json").read_text())
-        except (OSError, json.JSONDecodeError):
+        info = _read_info(run_dir)
+        if info is None:
             continue
         status = "done" if (run_dir / "DONE").exists() else info.get("status", "pending")
         if status == "running":
@@ -102,24 +101,43 @@ def _manifest_runs(root: Path) -> list[tuple[str, str, str, int]]:
     return out
 
 
+def _read_info(run_dir: Path) -> dict | None:
+    try:
+        return json.loads((run_dir / "run.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def run_state(run_dir: Path) -> tuple[str, str | None]:
+    """(pending | running | done | failed | interrupted, error), as the run directory says."""
+    if (run_dir / "DONE").exists():
+        return "done", None
+    info = _read_info(run_dir)
+    return ("pending", None) if info is None else (info.get("status", "pending"), info.get("error"))
+
+
+def _alive(info: dict, run_dir: Path) -> bool | None:
+    """Whether the run's process is alive; None when it cannot be told (another host, no pid)."""
+    pid, host = info.get("pid"), info.get("provenance", {}).get("host")
+    if not pid or host != socket.gethostname():
+        return None
+    return _is_bench_process(int(pid), run_dir)
+
+
 def _running_or_not(info: dict, run_dir: Path) -> str:
     """A run that says "running" but cannot have said otherwise (kill -9, node lost): on this
     host its process is checked (``killed``); elsewhere, files unchanged for 30 min (``stale``).
     Rerunning the sweep resumes either."""
-    pid, host = info.get("pid"), info.get("provenance", {}).get("host")
-    if pid and host == socket.gethostname():
-        return "running" if _is_bench_process(int(pid), run_dir) else "killed"
-    return "stale" if time.time() - _last_write(run_dir) > STALE_SECONDS else "running"
+    alive = _alive(info, run_dir)
+    if alive is None:
+        return "stale" if time.time() - _last_write(run_dir) > STALE_SECONDS else "running"
+    return "running" if alive else "killed"
 
 
 def is_live(run_dir: Path) -> bool:
     """Whether a process on this host is running this run now."""
-    try:
-        info = json.loads((run_dir / "run.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return False
-    return (info.get("status") == "running" and info.get("provenance", {}).get("host") == socket.gethostname()
-            and bool(info.get("pid")) and _is_bench_process(int(info["pid"]), run_dir))
+    info = _read_info(run_dir)
+    return info is not None and info.get("status") == "running" and bool(_alive(info, run_dir))
 
 
 def _is_bench_process(pid: int, run_dir: Path) -> bool:

@@ -15,7 +15,6 @@ the same seed gives the same episodes regardless of how the envs are stepped.
 from __future__ import annotations
 
 from collections.abc import Callable
-
 from dataclasses import asdict, dataclass
 
 import gymnasium as gym
@@ -117,6 +116,7 @@ class VecTaskEnv:
         spec: the task.
         envs: single envs already wrapped in ``SparseSuccessEnv``.
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
+        make: builds one more such env (``renew`` rebuilds the simulators with it).
     """
 
     def __init__(self, spec: TaskSpec, envs: list[SparseSuccessEnv], seed: int,

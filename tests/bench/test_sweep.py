@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.executors import LocalPool, run_state
-from bench.results import align, is_live, load_results, run_table
+from bench.executors import LocalPool
+from bench.results import align, is_live, load_results, run_state, run_table
 from bench.sweep import ablation_points, expand
 from bench.tables import render, summary
 from tasks.errors import BenchError
