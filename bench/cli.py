@@ -13,7 +13,6 @@ import signal
 import sys
 from collections.abc import Callable
 
-from bench.sweep import ABLATIONS
 from tasks.errors import BenchError
 
 
@@ -43,7 +42,6 @@ def cmd_list(args) -> int:
                      "act_dim": spec.act_dim, "horizon": spec.horizon, "available": ok,
                      "reason": reason, "demo_source": spec.demo_source,
                      "paper_base_success": spec.paper_base_success,
-                     "decorator_hparams": {k: vars(v) for k, v in spec.decorator_hparams.items()},
                      "notes": spec.notes})
     if args.json:
         _emit_json({"tasks": rows})
@@ -65,7 +63,7 @@ def _list_methods(args) -> int:
 
         load_plugin(path)
     rows = [{"name": m.name, "uses_base": m.uses_base, "learns": m.learns, "description": m.description,
-             "module": m.__module__} for m in list_methods()]
+             "ablations": sorted(m.ablations), "module": m.__module__} for m in list_methods()]
     if args.json:
         _emit_json({"methods": rows})
         return 0
@@ -181,7 +179,7 @@ def cmd_train_base(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from methods.online import train_online
+    from bench.training import train_online
 
     summary = train_online(args.task, args.method, base=args.base, seed=args.seed, profile=args.profile,
                            steps=args.steps, overrides=args.set, out=args.out, base_checkpoint=args.base_ckpt,
@@ -202,9 +200,9 @@ def cmd_train(args) -> int:
 def cmd_run(args) -> int:
     from pathlib import Path
 
+    from bench import rundir
     from bench.executors import LocalPool, SlurmOptions, submit_slurm
     from bench.sweep import expand
-    from methods.engine import atomic_write
 
     demos = _task_paths(args.demos, "--demos", default="*")
     specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
@@ -215,16 +213,13 @@ def cmd_run(args) -> int:
         print(f"skipped {task}: {reason}", file=sys.stderr)
     print(f"sweep {out}: {len(specs)} runs", file=sys.stderr)
     # validate every run's config before any work (a bad --set fails here, in one line)
-    from methods.online import resolve
+    from bench.training import resolve
 
-    for spec in {(s.task, s.method, s.base): s for s in specs}.values():
+    for spec in {(s.task, s.method, s.base, s.overrides): s for s in specs}.values():
         resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
-    out.mkdir(parents=True, exist_ok=True)
-    manifest = out / "sweep.json"  # every run ever asked for in OUT (bench status counts the pending)
-    runs = [s.train_args(out) for s in specs]
-    earlier = json.loads(manifest.read_text()).get("runs", []) if manifest.exists() else []
-    runs = [r for r in earlier if r not in runs] + runs
-    atomic_write(manifest, json.dumps({"argv": sys.argv[1:], "skipped": skipped, "runs": runs}, indent=2))
+    jobs = _jobs(args.jobs) if args.executor == "local" else None
+    # every run ever asked for in OUT (bench status counts the pending)
+    rundir.write_sweep(out, sys.argv[1:], skipped, [s.manifest_entry(out) for s in specs])
     base_ckpts = _prepare_bases(specs, _task_paths(args.base_ckpt, "--base-ckpt"))
     if args.executor == "slurm":
         options = SlurmOptions(partition=args.partition, time_min=args.time_min, cpus=args.cpus_per_run,
@@ -236,17 +231,29 @@ def cmd_run(args) -> int:
         outcome = {"submitted": ids}
         failed = 0
     else:
-        import os
-
-        results = LocalPool(args.jobs or os.cpu_count() or 1).run(specs, out, base_ckpts)
-        failed = sum(r.status != "done" for r in results)
-        outcome = {"done": len(results) - failed, "failed": failed}
+        results = LocalPool(jobs).run(specs, out, base_ckpts)
+        failed = sum(r.status not in ("done", "skipped") for r in results)
+        outcome = {"done": sum(r.status == "done" for r in results), "failed": failed,
+                   "skipped": sum(r.status == "skipped" for r in results)}
     summary = {"out": str(out), "runs": len(specs), "skipped": [t for t, _ in skipped], **outcome}
     if args.json:
         _emit_json(summary)
     else:
         print(f"results in {out}: `bench plot {out}` and `bench table {out}`")
     return 1 if failed else 0
+
+
+def _jobs(jobs: int | None) -> int:
+    import os
+
+    cores = os.cpu_count() or 1
+    if jobs is None:
+        return cores
+    if jobs < 1:
+        raise BenchError(f"--jobs must be >= 1, got {jobs}")
+    if jobs > 4 * cores:
+        raise BenchError(f"--jobs {jobs} is far above this machine's {cores} cores (at most {4 * cores})")
+    return jobs
 
 
 def _task_paths(items: list[str], flag: str, default: str | None = None) -> dict[str, str]:
@@ -290,6 +297,7 @@ def cmd_status(args) -> int:
         runs["status"] = [held.get(Path(d).resolve(), s) if s != "done" else s
                           for d, s in zip(runs.run_dir, runs.status)]
     counts = runs.status.value_counts().to_dict()
+    damaged = runs[runs.status == "damaged"]
     if args.json:
         _emit_json({"counts": counts, "runs": runs.to_dict(orient="records")})
         return 0
@@ -298,10 +306,39 @@ def cmd_status(args) -> int:
     print("total: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     for run in runs[runs.status == "failed"].itertuples():
         print(f"failed: {run.run_dir}: {run.error}")
+    for run in damaged.itertuples():
+        print(f"damaged: {run.error}")
+    if len(damaged):
+        print(f"{len(damaged)} damaged runs are left out of plots and tables: rerun the sweep command "
+              "to repair them (from their checkpoints) or rerun them")
     lost = int(runs.status.isin(["killed", "stale", "interrupted"]).sum())
     if lost:
         print(f"{lost} runs stopped before finishing (killed, stale or interrupted): "
               "rerun the sweep command to resume them from their checkpoints")
+    return 0
+
+
+def cmd_config(args) -> int:
+    """Every ``--set`` key of a run with its type, default (the paper's), the profile's value and help."""
+    from bench.training import RunConfig, resolve
+    from methods.config import describe
+    from methods.method import get_method, load_plugin
+
+    for path in args.plugin:
+        load_plugin(path)
+    chosen = resolve(args.task, args.method, args.base, profile=args.profile, steps=args.steps, overrides=args.set)
+    defaults = RunConfig(task=chosen.task, method_name=chosen.method_name, base=chosen.base,
+                         base_profile=chosen.base_profile, seed=chosen.seed, method=get_method(args.method).Config())
+    rows = [r for r in describe(defaults, chosen) if r["key"].split(".")[0] in ("engine", "sac", "method")]
+    if args.json:
+        _emit_json({"task": chosen.task, "method": chosen.method_name, "profile": args.profile, "keys": rows})
+        return 0
+    cells = [[r["key"], r["type"], repr(r["default"]), repr(r["value"]) if r["value"] != r["default"] else "",
+              r["help"]] for r in rows]
+    header = ["key", "type", "default (paper)", f"{args.profile}" + (" + --set" if args.set else ""), "help"]
+    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(header[:4])]
+    for row in [header, *cells]:
+        print("  ".join(c.ljust(w) for c, w in zip(row[:4], widths)) + "  " + row[4])
     return 0
 
 
@@ -333,6 +370,11 @@ def cmd_table(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bench.training import PROFILES, base_archs
+    from methods.method import all_ablations, list_methods
+
+    base_archs, profiles = base_archs(), list(PROFILES)
+    method_names, ablations = [m.name for m in list_methods()], all_ablations()
     parser = _Parser(prog="bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
 
@@ -356,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train-base", help="train a base policy offline on a task's demonstrations")
     p.add_argument("task", help="task id, e.g. adroit/Door")
-    p.add_argument("--arch", required=True, choices=["bet", "diffusion", "mlp", "rnn", "cnn"])
+    p.add_argument("--arch", required=True, choices=base_archs)
     p.add_argument("--profile", default="quick", choices=["quick", "paper"],
                    help="quick: minutes on a laptop CPU; paper: the paper's steps and batch sizes")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -374,13 +416,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="one online run: a method refines a base policy on a task")
     p.add_argument("task", help="task id, e.g. adroit/Door")
-    p.add_argument("--method", required=True, help="policy_decorator, residual_rl, jsrl, base, sac, or a plugin's")
-    p.add_argument("--base", default="bet", help="base architecture (bet, diffusion, mlp, rnn, cnn; default bet)")
+    p.add_argument("--method", required=True, help=f"{', '.join(method_names)}, or a plugin's")
+    p.add_argument("--base", default="bet", help=f"base architecture ({', '.join(base_archs)}; default bet)")
     p.add_argument("--base-ckpt", default=None, help="use this base checkpoint instead of the stored/trained one")
     p.add_argument("--demos", default=None, help="demonstrations to train the base on, if it must be trained")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--profile", default="quick", choices=["quick", "paper"])
-    p.add_argument("--steps", type=int, default=None, help="env steps of training (overrides the profile)")
+    p.add_argument("--profile", default="quick", choices=profiles, help="quick (CPU-sized) or paper (default quick)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="env steps of training (overrides the profile; more than a done run had extends it)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. method.alpha=0.1 or sac.batch_size=256")
     p.add_argument("--out", default=None, help="run directory (default results/train/TASK/METHOD/VARIANT/seed=S)")
@@ -393,11 +436,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", required=True, help="all, or comma-separated method names")
     p.add_argument("--tasks", required=True, help="all, a suite (maniskill, adroit) or comma-separated task ids")
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
-    p.add_argument("--base", default="bet", help="base architecture for methods that use one (default bet)")
-    p.add_argument("--profile", default="quick", choices=["quick", "paper"])
-    p.add_argument("--ablation", default=None, choices=list(ABLATIONS))
+    p.add_argument("--base", default="bet", choices=base_archs, help="base architecture for methods that use one (default bet)")
+    p.add_argument("--profile", default="quick", choices=profiles)
+    p.add_argument("--ablation", default=None, help="an ablation family a method declares: " + ", ".join(
+        f"{family} ({', '.join(names)})" for family, names in sorted(ablations.items())))
     p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
+    p.add_argument("--set", action="append", default=[], metavar="[METHOD:]KEY=VALUE",
+                   help="override for every run (with METHOD: for that method's runs only)")
     p.add_argument("--demos", action="append", default=[], metavar="[TASK=]PATH",
                    help="demonstrations for training bases (repeatable; without TASK= for every task)")
     p.add_argument("--base-ckpt", action="append", default=[], metavar="TASK=PATH",
@@ -418,7 +463,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("status", help="runs of a sweep: pending / running / done / failed")
+    p = sub.add_parser("config", help="every --set key of a run: type, default (paper), profile value, help")
+    p.add_argument("task", help="task id, e.g. adroit/Door")
+    p.add_argument("--method", required=True, help=f"{', '.join(method_names)}, or a plugin's")
+    p.add_argument("--base", default="bet", choices=base_archs)
+    p.add_argument("--profile", default="quick", choices=profiles)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="show the values with these")
+    p.add_argument("--plugin", action="append", default=[], metavar="FILE.py")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("status", help="runs of a sweep: pending / running / done / failed / damaged")
     p.add_argument("results", help="a sweep directory, e.g. results/sweep")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_status)

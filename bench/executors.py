@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.results import is_live, run_state
+from bench import rundir
 from bench.sweep import RunSpec
 from tasks.errors import BenchError
 
@@ -45,7 +45,7 @@ def snapshot_code(out: Path) -> Path:
     import shutil
     import tempfile
 
-    from methods.online import SNAPSHOT_FILE, git_state
+    from bench.training import SNAPSHOT_FILE, git_state
 
     root = Path(__file__).resolve().parents[1]
     files = sorted(p for pkg in CODE_PACKAGES for p in (root / pkg).rglob("*.py"))
@@ -88,10 +88,10 @@ class LocalPool:
         self.progress = sys.stderr.isatty() if progress is None else progress
 
     def run(self, specs: list[RunSpec], out: Path, base_ckpts: dict[tuple[str, str], str]) -> list[Outcome]:
-        busy = [s for s in specs if is_live(s.run_dir(out))]  # another sweep's process is on it
+        busy = [s for s in specs if rundir.is_held(s.run_dir(out))]  # another process writes it
         for spec in busy:
             print(f"[sweep] skipped, running in another process: {spec.label}", file=sys.stderr)
-        todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done" and s not in busy]
+        todo = [s for s in specs if _status(s, out)[0] != "done" and s not in busy]
         outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo and s not in busy]
         running: dict[subprocess.Popen, tuple[RunSpec, float]] = {}
         env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads))
@@ -103,8 +103,11 @@ class LocalPool:
                 while todo and len(running) < self.jobs:
                     spec = todo.pop(0)
                     run_dir = spec.run_dir(out)
+                    if rundir.is_held(run_dir):  # taken by another sweep since the list was made
+                        outcomes.append(Outcome(spec, "skipped", "running in another process", 0.0))
+                        continue
                     run_dir.mkdir(parents=True, exist_ok=True)
-                    log = open(run_dir / "log.txt", "a")
+                    log = open(run_dir / rundir.LOG, "a")
                     proc = subprocess.Popen(_train_command(spec, out, base_ckpts.get((spec.task, spec.base))),
                                             stdout=subprocess.DEVNULL, stderr=log, env=env)
                     log.close()
@@ -112,9 +115,9 @@ class LocalPool:
                 time.sleep(0.2)
                 for proc in [p for p in running if p.poll() is not None]:
                     spec, began = running.pop(proc)
-                    status, error = run_state(spec.run_dir(out))
-                    if proc.returncode != 0 and status in ("done", "running", "pending"):
-                        status, error = "failed", error or _last_line(spec.run_dir(out) / "log.txt")
+                    status, error = _status(spec, out)
+                    if proc.returncode != 0 and status in ("done", "running", "pending", "killed"):
+                        status, error = "failed", _last_line(spec.run_dir(out) / rundir.LOG) or error
                     outcomes.append(Outcome(spec, status, error, time.perf_counter() - began))
                     self._report(outcomes, running, total, start, final=False, finished=outcomes[-1])
         except KeyboardInterrupt:
@@ -143,6 +146,11 @@ class LocalPool:
             print(line + what, file=sys.stderr, flush=True)
 
 
+def _status(spec: RunSpec, out: Path) -> tuple[str, str | None]:
+    state = rundir.inspect(spec.run_dir(out))
+    return state.status, state.error
+
+
 def _last_line(path: Path) -> str | None:
     try:
         lines = [line for line in path.read_text().splitlines() if line.strip()]
@@ -163,7 +171,7 @@ class TrainJob:
     def __call__(self) -> dict:
         command = _train_command(self.spec, Path(self.out), self.base_ckpt, self.code)
         proc = subprocess.run(command, capture_output=True, text=True, cwd=self.cwd)
-        status, error = run_state(self.spec.run_dir(self.out))
+        status, error = _status(self.spec, Path(self.out))
         if proc.returncode != 0 and status != "done":
             last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "bench train failed"
             raise RuntimeError(error or last)
@@ -194,7 +202,7 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     import submitit
 
     held = slurm_states(out)  # a run SLURM already holds is not submitted twice
-    todo = [s for s in specs if run_state(s.run_dir(out))[0] != "done" and s.run_dir(out).resolve() not in held]
+    todo = [s for s in specs if _status(s, out)[0] != "done" and s.run_dir(out).resolve() not in held]
     if not todo:
         return []
     # The job process starts in the code snapshot, so unpickling the job imports the submitted
@@ -216,17 +224,12 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
     executor.update_parameters(**params)
     jobs = executor.submit_array([TrainJob(s, str(out), base_ckpts.get((s.task, s.base)), code) for s in todo])
     ids = [job.job_id for job in jobs]
-    manifest = out / "slurm_jobs.json"
-    previous = json.loads(manifest.read_text()) if manifest.exists() else []
-    from methods.engine import atomic_write
-
-    atomic_write(manifest, json.dumps(previous + [{"job_id": j.job_id, "run_dir": str(s.run_dir(out))}
-                                                  for j, s in zip(jobs, todo)], indent=2))
+    rundir.record_slurm_jobs(out, [{"job_id": j.job_id, "run_dir": str(s.run_dir(out))} for j, s in zip(jobs, todo)])
     if wait:  # squeue, not submitit's watcher: it needs sacct, which small clusters lack
         last = None
         while True:
             held = slurm_states(out)
-            states = [held.get(s.run_dir(out).resolve()) or run_state(s.run_dir(out))[0] for s in todo]
+            states = [held.get(s.run_dir(out).resolve()) or _status(s, out)[0] for s in todo]
             line = "[sweep] " + ", ".join(f"{states.count(k)} {k}" for k in sorted(set(states)))
             if line != last:  # one line whenever the counts change
                 print(line, file=sys.stderr, flush=True)
@@ -235,7 +238,7 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
                 break
             time.sleep(5)
         for spec in todo:
-            status, error = run_state(spec.run_dir(out))
+            status, error = _status(spec, out)
             if status != "done":
                 print(f"bench: {spec.label}: {status}" + (f" ({error})" if error else ""), file=sys.stderr)
     return ids
@@ -244,13 +247,12 @@ def submit_slurm(specs: list[RunSpec], out: Path, base_ckpts: dict, options: Slu
 def slurm_states(out: str | Path) -> dict[Path, str]:
     """{run directory: queued | running} for the runs of ``out`` that SLURM still holds (from
     ``out/slurm_jobs.json`` and ``squeue``); empty without a manifest or without squeue."""
-    manifest = Path(out) / "slurm_jobs.json"
-    if not manifest.exists():
+    jobs = rundir.read_slurm_jobs(Path(out))
+    if not jobs:
         return {}
     try:
-        jobs = json.loads(manifest.read_text())
         listed = subprocess.run(["squeue", "-h", "-r", "-o", "%i %T"], capture_output=True, text=True, timeout=30)
-    except (OSError, json.JSONDecodeError, subprocess.TimeoutExpired):
+    except (OSError, subprocess.TimeoutExpired):
         return {}
     states = dict(line.split() for line in listed.stdout.splitlines() if len(line.split()) == 2)
     names = {"PENDING": "queued", "REQUEUED": "queued", "RUNNING": "running", "COMPLETING": "running",

@@ -8,15 +8,11 @@ every run of a sweep has its own directory and a repeated sweep finds its runs a
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bench.rundir import run_path
 from tasks.errors import BenchError
-
-ALPHA_GRID = (0.01, 0.03, 0.1, 0.3, 0.5)
-H_GRID = (0, 30_000, 100_000, 300_000, 1_000_000)
-ABLATIONS = ("components", "alpha", "H", "alpha_H", "actor_input", "critic_input")
 
 
 @dataclass(frozen=True)
@@ -33,7 +29,11 @@ class RunSpec:
     plugins: tuple[str, ...] = field(default=())
 
     def run_dir(self, out: str | Path) -> Path:
-        return Path(out) / self.task / self.method / self.variant / f"seed={self.seed}"
+        return run_path(out, self.task, self.method, self.variant, self.seed)
+
+    def manifest_entry(self, out: str | Path) -> dict:
+        return {"task": self.task, "method": self.method, "variant": self.variant, "seed": self.seed,
+                "args": self.train_args(out)}
 
     def train_args(self, out: str | Path) -> list[str]:
         """The ``bench train`` arguments of this run."""
@@ -56,23 +56,17 @@ class RunSpec:
         return f"{self.task} {self.method} {self.variant} seed={self.seed}"
 
 
-def ablation_points(kind: str) -> list[tuple[str, tuple[str, ...]]]:
-    """(variant suffix, overrides) for each point of an ablation family of policy_decorator."""
-    if kind == "components":
-        return [(f"residual={int(r)}-progressive={int(p)}-bounded={int(b)}",
-                 (f"method.residual={r}", f"method.progressive={p}", f"method.bounded={b}"))
-                for r, p, b in itertools.product([True, False], repeat=3)]
-    if kind == "alpha":
-        return [(f"alpha={a}", (f"method.alpha={a}",)) for a in ALPHA_GRID]
-    if kind == "H":
-        return [(f"H={h}", (f"method.H={h}",)) for h in H_GRID]
-    if kind == "alpha_H":  # the full grid, for heatmaps of final success per task
-        return [(f"alpha={a}-H={h}", (f"method.alpha={a}", f"method.H={h}")) for a in ALPHA_GRID for h in H_GRID]
-    if kind == "actor_input":
-        return [(f"actor_input={v}", (f"method.actor_input={v}",)) for v in ("obs", "obs+base_action")]
-    if kind == "critic_input":
-        return [(f"critic_input={v}", (f"method.critic_input={v}",)) for v in ("sum", "concat", "res")]
-    raise BenchError(f"unknown ablation {kind!r}. Valid: {', '.join(ABLATIONS)}")
+def ablation_points(method: str, family: str) -> list[tuple[str, tuple[str, ...]]]:
+    """(variant suffix, overrides) of each point of ``method``'s ablation ``family``."""
+    from methods.method import all_ablations, get_method
+
+    cls = get_method(method)
+    if family not in cls.ablations:
+        families = all_ablations()
+        if family in families:
+            raise BenchError(f"ablation {family!r} is declared by {', '.join(families[family])}, not {method}")
+        raise BenchError(f"unknown ablation {family!r}. Valid: {', '.join(sorted(families))}")
+    return list(cls.ablations[family])
 
 
 def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str = "quick",
@@ -82,6 +76,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
     """The sweep's run specs, and the (task, reason) pairs it skips as unavailable here.
 
     ``demos`` maps task ids (or ``*`` for every task) to demonstration files for training bases.
+    An override ``METHOD:key=value`` applies to that method's runs only (``policy_decorator:method.H=20000``).
     """
     from methods.method import get_method, list_methods, load_plugin
     from tasks.registry import resolve_tasks
@@ -96,10 +91,17 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         method_names = [m.strip() for m in methods.split(",") if m.strip()]
         for name in method_names:
             get_method(name)  # one-line error with the valid names
-    if ablation is not None:
-        ablation_points(ablation)  # validate
-        if method_names != ["policy_decorator"]:
-            method_names = ["policy_decorator"]
+    if ablation is not None:  # the methods that declare this family (all of them when asked for all)
+        from methods.method import all_ablations
+
+        declaring = all_ablations().get(ablation)
+        if declaring is None:
+            raise BenchError(f"unknown ablation {ablation!r}. Valid: {', '.join(sorted(all_ablations()))}")
+        method_names = [m for m in method_names if m in declaring] if methods != "all" else declaring
+        if not method_names:
+            raise BenchError(f"ablation {ablation!r} is declared by {', '.join(declaring)}, "
+                             f"none of --methods {methods}")
+    shared, per_method = _split_overrides(overrides or [], method_names)
     specs, skipped = [], []
     for spec in resolve_tasks(tasks):
         ok, reason = spec.availability()
@@ -109,14 +111,27 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         for name in method_names:
             uses_base = get_method(name).uses_base
             run_base = base if uses_base else None
-            points = ablation_points(ablation) if ablation else [("", ())]
+            points = ablation_points(name, ablation) if ablation else [("", ())]
             for suffix, extra in points:
                 variant = "-".join(p for p in (run_base or "nobase", suffix) if p)
                 for seed in range(seeds):
                     specs.append(RunSpec(task=spec.id, method=name, seed=seed, base=run_base, profile=profile,
-                                         variant=variant, overrides=tuple(overrides or ()) + extra, steps=steps,
+                                         variant=variant, overrides=tuple(shared + per_method.get(name, [])) + extra, steps=steps,
                                          demos=(demos or {}).get(spec.id, (demos or {}).get("*")),
                                          plugins=tuple(plugins or ())))
     if not specs and not skipped:
         raise BenchError("the sweep is empty")
     return specs, skipped
+
+
+def _split_overrides(overrides: list[str], methods: list[str]) -> tuple[list[str], dict[str, list[str]]]:
+    shared, per_method = [], {}
+    for item in overrides:
+        prefix, sep, rest = item.partition(":")
+        if sep and "=" not in prefix:
+            if prefix not in methods:
+                raise BenchError(f"--set {item}: {prefix!r} is not one of this sweep's methods ({', '.join(methods)})")
+            per_method.setdefault(prefix, []).append(rest)
+        else:
+            shared.append(item)
+    return shared, per_method

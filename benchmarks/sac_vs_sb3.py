@@ -51,6 +51,7 @@ def make_pendulum():
 
 
 def run_ours(seed: int, steps: int, out: Path) -> dict:
+    from bench.rundir import RunFiles
     from methods.engine import Engine, EngineConfig
     from methods.method import MethodContext, get_method
     from methods.sac import SACConfig
@@ -67,7 +68,8 @@ def run_ours(seed: int, steps: int, out: Path) -> dict:
                     critic_lr=HP["lr"], training_freq=1, utd=1.0, learning_starts=HP["learning_starts"],
                     hidden=HP["hidden"], max_grad_norm=1e9)
     engine = Engine(engine_cfg, sac, method, VecTaskEnv(spec, [make_pendulum()], seed),
-                    VecTaskEnv(spec, [make_pendulum()], seed + 1), out / f"ours_seed{seed}", seed, progress=False)
+                    VecTaskEnv(spec, [make_pendulum()], seed + 1), RunFiles(out / f"ours_seed{seed}"), seed,
+                    progress=False)
     summary = engine.run()
     engine.close()
     curve = [(r["env_step"], r["return"]) for r in engine.eval_rows]

@@ -27,6 +27,9 @@ def write_run(run_dir: Path, task: str, method: str, seed: int, curve: np.ndarra
     (run_dir / "eval.csv").write_text("\n".join(lines) + "\n")
     (run_dir / "run.json").write_text(json.dumps({"task": task, "method": method, "seed": seed, "status": status,
                                                   "error": None if status != "failed" else "synthetic failure"}))
+    every = int(steps[1] - steps[0]) if len(steps) > 1 else max(int(steps[-1]), 1)
+    (run_dir / "config.json").write_text(json.dumps({"config": {"engine": {"total_steps": int(steps[-1]),
+                                                                           "eval_every": every}}}))
     if status == "done":
         (run_dir / "DONE").write_text("synthetic\n")
 

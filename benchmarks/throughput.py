@@ -25,7 +25,7 @@ NETS = dict(hidden="[256,256,256]", batch=1024, training_freq=64, utd=0.25)
 
 
 def ours(task: str, base: str, warm: int, steps: int, threads: int, base_ckpt: str | None, demos: str | None) -> dict:
-    from methods.online import train_online
+    from bench.training import train_online
 
     out = Path(tempfile.mkdtemp()) / "run"
     sets = [f"sac.hidden={NETS['hidden']}", f"sac.batch_size={NETS['batch']}", f"sac.training_freq={NETS['training_freq']}",
@@ -77,8 +77,8 @@ def sb3(task: str, warm: int, steps: int, threads: int) -> dict:
 
 def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str | None) -> dict:
     """Each piece alone: env step (4 envs), one base call per decision, 0.25 updates per env step."""
+    from bench.training import load_base
     from methods.method import MethodContext, get_method
-    from methods.online import load_base
     from methods.replay import ReplayBuffer
     from methods.sac import SACAgent, SACConfig
     from tasks.envs import make_vec_env
@@ -111,7 +111,7 @@ def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str 
     method = cls(cls.Config(), MethodContext(spec, 4, 1, make_base, base, chunk, 0, torch.Generator()))
     cfg = SACConfig(batch_size=NETS["batch"])
     agent = SACAgent(cfg, method.actor_in_dim, method.actor_out_dim, spec.obs_dim, method.critic_action_dim)
-    method.attach(agent)
+    method.agent = agent
     fields = {"obs": spec.obs_dim, "next_obs": spec.obs_dim, "actor_out": method.actor_out_dim, "reward": 0,
               "terminated": 0, **method.extra_fields()}
     buffer = ReplayBuffer(4096, fields)

@@ -7,6 +7,7 @@ field's type; unknown keys are answered with the closest names; all before any w
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import types
 import typing
@@ -62,6 +63,9 @@ def apply_overrides(config, overrides: list[str]):
             sections = {k.rsplit(".", 1)[0] for k in valid if "." in k}
             if key in sections:
                 raise BenchError(f"--set {key}: is a section; set one of its keys, e.g. {key}.<key>")
+            in_a_section = [k for k in valid if k.rsplit(".", 1)[-1] == key]  # sigma -> method.sigma
+            if in_a_section:
+                raise BenchError(f"unknown config key {key!r}; did you mean {' or '.join(map(repr, in_a_section))}?")
             raise unknown_choice("config key", key, valid)
         config = _set(config, key.split("."), text, key)
     return config
@@ -92,3 +96,48 @@ def _all_keys(config, prefix: str = "") -> list[str]:
 
 def to_dict(config) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def field_help(cls) -> dict[str, str]:
+    """{field: help} from the ``Args:`` blocks of a dataclass's docstrings (its bases' too;
+    ``a / b: text`` names two)."""
+    helps: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(klass) and klass.__doc__:
+            helps.update(_args_block(klass.__doc__))
+    return helps
+
+
+def _args_block(doc: str) -> dict[str, str]:
+    doc = inspect.cleandoc(doc)
+    lines = doc.split("Args:", 1)[1].splitlines() if "Args:" in doc else []
+    helps: dict[str, str] = {}
+    names: list[str] = []
+    for line in lines:
+        head, sep, text = line.strip().partition(": ")
+        candidates = [n.strip() for n in head.split("/")]
+        if sep and all(n.isidentifier() for n in candidates) and not line.startswith("        "):
+            names = candidates
+            for name in names:
+                helps[name] = text.strip()
+        elif names and line.strip():
+            for name in names:
+                helps[name] += " " + line.strip()
+    return helps
+
+
+def describe(config, profiled, prefix: str = "") -> list[dict]:
+    """Every ``--set`` key of ``config`` with its type, default, the value ``profiled`` (the same
+    config after a profile and overrides) gives it, and its help text."""
+    rows = []
+    helps = field_help(type(config))
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        value, chosen = getattr(config, f.name), getattr(profiled, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += describe(value, chosen, prefix + f.name + ".")
+            continue
+        hint = hints[f.name]
+        rows.append({"key": prefix + f.name, "type": getattr(hint, "__name__", str(hint)).replace("typing.", ""),
+                     "default": value, "value": chosen, "help": helps.get(f.name, "")})
+    return rows

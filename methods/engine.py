@@ -1,34 +1,34 @@
-"""The online RL engine every method runs on: collect, update, evaluate, log, checkpoint.
+"""The online RL engine every method runs on: collect, store, update, evaluate, log, checkpoint.
 
-One loop for all methods. Per decision it asks the method for actions (a chunk of env steps
-for chunked bases; env steps are always counted in simulator steps), steps the envs, lets the
-method record what belongs to s', stores one transition per env (reward summed over the chunk
-and shifted by ``reward_shift``: sparse success {0, 1} becomes {-1, 0}; ``terminated`` stops
-bootstrapping, truncation does not, and ``next_obs`` is the true final observation), and after
-every ``training_freq`` decisions runs ``training_freq * utd`` SAC updates once learning starts.
+One loop for all methods (``Engine.run``). Per decision it asks the method for actions (a chunk
+of env steps for chunked bases; env steps are always counted in simulator steps), steps the
+envs, lets the method record what belongs to s', stores one transition per env (reward summed
+over the chunk and shifted by ``reward_shift``: sparse success {0, 1} becomes {-1, 0};
+``terminated`` stops bootstrapping, truncation does not, and ``next_obs`` is the true final
+observation), and after every ``training_freq`` decisions runs ``training_freq * utd`` SAC
+updates once learning starts.
 
 Evaluation follows one protocol (``methods.evaluation``): fixed seeds, exactly E episodes, the
 deterministic policy; at step 0 the base alone, then every ``eval_every`` env steps and at the
-end. Metrics are tidy rows (``eval.csv``, and ``train.csv`` in long format) rewritten
-atomically.
+end. Metrics are tidy rows handed to a ``RunStore`` (bench writes them to the run directory;
+the engine knows no files).
 
-Resuming. Every ``checkpoint_every`` env steps the engine ends all training episodes in
-progress (stored as time-limit truncations, which SAC bootstraps through) and saves networks,
-optimisers, entropy coefficient, RNG states, counters, method state, metrics and optionally the
+Resuming. Every ``checkpoint_every`` env steps, and at the end, the engine ends all training
+episodes in progress (stored as time-limit truncations, which SAC bootstraps through) and saves
+networks, optimisers, entropy coefficient, RNG states, counters, method state, metrics and the
 buffer. Because the cut happens in uninterrupted runs too, a run killed at any moment and
-restarted from its last checkpoint produces exactly the same metrics on CPU.
+restarted from its last checkpoint produces exactly the same metrics on CPU, and a finished
+run extended to more steps continues as if it had been asked for them from the start.
 """
 
 from __future__ import annotations
 
-import csv
-import io
+import dataclasses
 import math
-import os
 import sys
 import time
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 
@@ -37,19 +37,30 @@ from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
 from methods.replay import ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 
 
 class Diverged(RuntimeError):
     """A loss became NaN or infinite."""
 
 
+class RunStore(Protocol):
+    """Where the engine's results go (``bench.rundir.RunFiles`` writes a run directory)."""
+
+    def write_evals(self, rows: list[dict]) -> None: ...
+    def write_train(self, rows: list[dict]) -> None: ...
+    def save_checkpoint(self, state: dict) -> None: ...
+    def load_checkpoint(self) -> dict | None: ...
+
+
 @dataclass
 class EngineConfig:
-    """The loop's budget and cadence (all in env steps unless said otherwise).
+    """The loop's budget and cadence (all in env steps unless said otherwise). Defaults are the
+    official code's (its notes, section 1.7); the ``quick`` profile scales them to a CPU.
 
     Args:
-        total_steps: simulator steps of training, summed over envs.
+        total_steps: simulator steps of training, summed over envs (None: the paper's 3M, 4M for
+            chunked bases).
         num_envs: parallel training envs.
         eval_every: env steps between evaluations (plus one at step 0 and one at the end).
         eval_episodes: episodes per evaluation (exactly this many, fixed seeds).
@@ -59,60 +70,94 @@ class EngineConfig:
         save_buffer: include the replay buffer in checkpoints (needed for an exact resume).
         reward_shift: added to each decision's summed reward (-1: sparse success -> {-1, 0}).
         threads: torch CPU threads (None: torch's default).
+        tensorboard: also write the logged metrics as TensorBoard events (the CSVs stay the record).
     """
 
-    total_steps: int = 100_000
-    num_envs: int = 4
-    eval_every: int = 10_000
+    total_steps: int | None = None
+    num_envs: int = 16
+    eval_every: int = 50_000
     eval_episodes: int = 50
-    eval_envs: int = 4
-    checkpoint_every: int = 10_000
-    log_every: int = 2_000
+    eval_envs: int = 5
+    checkpoint_every: int = 100_000
+    log_every: int = 20_000
     save_buffer: bool = True
     reward_shift: float = -1.0
     threads: int | None = None
+    tensorboard: bool = False
 
     def __post_init__(self):
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",
                      "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+@dataclass
+class Counters:
+    """Where the loop is; saved and restored as a whole."""
+
+    env_steps: int = 0
+    decisions: int = 0
+    updates: int = 0
+    pending: int = 0  # decisions collected since the last round of updates
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    next_log: int = 0
+
+
+@dataclass
+class LogWindow:
+    """What happened since the last training-log row."""
+
+    env_steps: int = 0
+    seconds: dict[str, float] = field(default_factory=dict)
+    success: list[float] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+    lengths: list[float] = field(default_factory=list)
+    losses: dict[str, torch.Tensor] = field(default_factory=dict)  # summed, on the device
+    updates: int = 0
 
 
 class Engine:
-    """Runs one method on one task into ``run_dir``.
+    """Runs one method on one task, handing results to ``store``.
 
     Args:
-        cfg: the loop's settings.
+        cfg: the loop's settings (``total_steps`` resolved).
         sac: the SAC settings.
         method: the method instance (already built with its context).
         train_env / eval_env: ``VecTaskEnv``-like envs.
-        run_dir: where metrics and checkpoints go.
-        seed: the run's seed (network init, sampling, evaluation seeds).
+        store: where metrics and checkpoints go (``RunStore``).
+        seed: the run's seed (sampling, evaluation seeds).
         progress: print a line per evaluation on stderr.
+        tensorboard: a ``SummaryWriter``-like object (``add_scalar``), or None.
     """
 
-    def __init__(self, cfg: EngineConfig, sac: SACConfig, method: Method, train_env, eval_env, run_dir: Path,
-                 seed: int, progress: bool = True, label: str = ""):
+    def __init__(self, cfg: EngineConfig, sac: SACConfig, method: Method, train_env, eval_env, store: RunStore,
+                 seed: int, progress: bool = True, label: str = "", tensorboard=None):
+        if cfg.total_steps is None:
+            raise ValueError("EngineConfig.total_steps must be resolved before the engine is built")
         self.cfg, self.sac, self.method, self.env, self.eval_env = cfg, sac, method, train_env, eval_env
-        self.run_dir, self.seed, self.progress, self.label = Path(run_dir), seed, progress, label
-        self.ckpt_path = self.run_dir / "checkpoints" / "last.pt"
+        self.store, self.seed, self.progress, self.label, self.tb = store, seed, progress, label, tensorboard
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                               method.critic_action_dim) if method.learns else None
-        method.attach(self.agent)
-        fields = {"obs": train_env.obs_dim, "next_obs": train_env.obs_dim, "actor_out": method.actor_out_dim,
-                  "reward": 0, "terminated": 0, **method.extra_fields()}
-        capacity = self.sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
-        self.buffer = ReplayBuffer(capacity, fields) if method.learns else None
-        self.env_steps = self.decisions = self.updates = self.pending = 0
-        self.next_eval, self.next_checkpoint, self.next_log = 0, cfg.checkpoint_every, cfg.log_every
+        method.agent = self.agent
+        self.buffer = None
+        if method.learns:
+            fields = {"obs": train_env.obs_dim, "next_obs": train_env.obs_dim, "actor_out": method.actor_out_dim,
+                      "reward": 0, "terminated": 0, **method.extra_fields()}
+            capacity = sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
+            self.buffer = ReplayBuffer(capacity, fields)
+        self.count = Counters(next_checkpoint=cfg.checkpoint_every, next_log=cfg.log_every)
         self.seconds = {"collect": 0.0, "update": 0.0, "eval": 0.0}
         self.base_seconds_offset = 0.0
         self.eval_rows: list[dict] = []
         self.train_rows: list[dict] = []
         self.obs: torch.Tensor | None = None
-        self._since_log = self._fresh_log_window()
+        self.window = self._new_window()
+        self._wall_before = 0.0
+        self._last_cut = -1
 
     def close(self) -> None:
         self.env.close()
@@ -123,80 +168,89 @@ class Engine:
     def run(self) -> dict:
         if self.cfg.threads:
             torch.set_num_threads(self.cfg.threads)
-        resumed = self._resume()
+        resumed = self.resume()
         self._wall_start = time.perf_counter() - self._wall_before
         if not self.method.learns:
             return self._evaluate_frozen()
         if not resumed:
             self.obs = self.env.reset()
+        c, total = self.count, self.cfg.total_steps
         while True:
-            while self.next_eval <= min(self.env_steps, self.cfg.total_steps):
-                self._eval_row(self.next_eval)
-                self.next_eval = self._grid_after(self.next_eval)
-            if self.env_steps >= self.cfg.total_steps:
+            while c.next_eval <= min(c.env_steps, total):  # evaluate: every grid step reached
+                self.evaluate_row(c.next_eval)
+                c.next_eval = self._grid_after(c.next_eval)
+            if c.env_steps >= total:
                 break
-            self._decision()
-            if self.env_steps >= self.next_log:
-                self._log_row()
-                self.next_log += self.cfg.log_every
-            if self.env_steps >= self.next_checkpoint and self.env_steps < self.cfg.total_steps:
-                self.next_checkpoint += self.cfg.checkpoint_every  # before saving: the resumed run must not cut again
-                self._cut_episodes()
+            transition, episodes = self.collect()
+            self.buffer.add(transition)  # store
+            self._record_episodes(episodes)
+            self.update()
+            if c.env_steps >= c.next_log:
+                self.log_row()
+                c.next_log += self.cfg.log_every
+            if c.env_steps >= c.next_checkpoint:
+                c.next_checkpoint += self.cfg.checkpoint_every  # before saving: a resumed run must not cut again
                 self.checkpoint()
-        self.checkpoint()
+        # the final state; cut unless a checkpoint just did, so that an extension continues as
+        # an uninterrupted run would (exactly so when total_steps is a multiple of checkpoint_every)
+        self.checkpoint(cut=self._last_cut != c.env_steps)
         return self.summary()
 
     def _grid_after(self, step: int) -> int:
         nxt = step + self.cfg.eval_every
         return self.cfg.total_steps if step < self.cfg.total_steps < nxt else nxt
 
-    def _decision(self) -> None:
-        cfg, env, method = self.cfg, self.env, self.method
+    def collect(self) -> tuple[dict[str, torch.Tensor], list]:
+        """One decision in every training env: (the transitions to store, finished episodes)."""
+        c, method, env = self.count, self.method, self.env
         start = time.perf_counter()
         warm = len(self.buffer) < self.sac.learning_starts
-        out = method.act(self.obs, WARMUP if warm else EXPLORE, self.decisions)
+        out = method.act(self.obs, WARMUP if warm else EXPLORE, c.decisions)
         n = env.num_envs
-        obs0 = self.obs
+        obs0 = obs = self.obs
         reward = torch.zeros(n)
         terminated = torch.zeros(n, dtype=torch.bool)
         done = torch.zeros(n, dtype=torch.bool)
         final_obs = obs0.clone()
         episodes = []
-        obs = obs0
         for j in range(method.chunk):
             active = ~done
             if j > 0:
                 method.observe(obs, active)
             step = env.step(out.action[:, j], active.numpy() if j > 0 else None)
-            self.env_steps += int(active.sum())
+            c.env_steps += int(active.sum())
             reward += step.reward
             terminated |= step.terminated
-            finished = step.done & active
             final_obs[active] = step.final_obs[active]
-            done |= finished
+            done |= step.done & active
             episodes += step.episodes
             obs = step.obs
             if done.all():
                 break
         self.obs = obs
         extras = method.after_decision(obs, final_obs, done)
-        self.buffer.add({"obs": obs0, "next_obs": final_obs, "actor_out": out.actor_out,
-                         "reward": reward + cfg.reward_shift, "terminated": terminated.float(),
-                         **out.extras, **extras})
-        self.decisions += n
-        self.pending += n
-        method.on_episodes(episodes)
-        for ep in episodes:
-            self._since_log["success"].append(float(ep.success_once))
-            self._since_log["return"].append(ep.episode_return)
-            self._since_log["length"].append(ep.length)
+        c.decisions += n
+        c.pending += n
         self.seconds["collect"] += time.perf_counter() - start
-        if len(self.buffer) >= self.sac.learning_starts:
-            while self.pending >= self.sac.training_freq:
-                self.pending -= self.sac.training_freq
-                self._update_round()
-        else:
-            self.pending %= self.sac.training_freq
+        return ({"obs": obs0, "next_obs": final_obs, "actor_out": out.actor_out,
+                 "reward": reward + self.cfg.reward_shift, "terminated": terminated.float(),
+                 **out.extras, **extras}, episodes)
+
+    def _record_episodes(self, episodes: list) -> None:
+        for ep in episodes:
+            self.window.success.append(float(ep.success_once))
+            self.window.returns.append(ep.episode_return)
+            self.window.lengths.append(ep.length)
+
+    def update(self) -> None:
+        """The rounds of SAC updates that are due (none before learning starts)."""
+        c, sac = self.count, self.sac
+        if len(self.buffer) < sac.learning_starts:
+            c.pending %= sac.training_freq
+            return
+        while c.pending >= sac.training_freq:
+            c.pending -= sac.training_freq
+            self._update_round()
 
     def _update_round(self) -> None:
         start = time.perf_counter()
@@ -205,28 +259,26 @@ class Engine:
             batch = self.buffer.sample(self.sac.batch_size, self.generator)
             for key, value in self.agent.update(batch, self.method, self.generator).items():
                 sums[key] = sums[key] + value if key in sums else value
-        self.updates += self.sac.updates_per_round
+        self.count.updates += self.sac.updates_per_round
         if not bool(torch.isfinite(sums["critic_loss"] + sums["actor_loss"])):  # one host sync per round
-            raise Diverged(f"non-finite loss at env step {self.env_steps} (update {self.updates}): "
+            raise Diverged(f"non-finite loss at env step {self.count.env_steps} (update {self.count.updates}): "
                            f"critic {float(sums['critic_loss']):.3g}, actor {float(sums['actor_loss']):.3g}")
-        window = self._since_log
-        window["updates"] += self.sac.updates_per_round
+        self.window.updates += self.sac.updates_per_round
         for key, value in sums.items():
-            window["losses"][key] = window["losses"].get(key, 0.0) + value
+            self.window.losses[key] = self.window.losses.get(key, 0.0) + value
         self.seconds["update"] += time.perf_counter() - start
 
     def _cut_episodes(self) -> None:
         """End every training episode in progress as a truncation and start the next ones in
-        renewed envs.
-
-        The transitions already stored stay as they are: not terminated, with the true s' and
-        the base action there, which is what a truncation bootstraps from."""
+        renewed envs. The transitions already stored stay as they are: not terminated, with the
+        true s' and the base action there, which is what a truncation bootstraps from."""
         done = torch.ones(self.env.num_envs, dtype=torch.bool)
         final_obs = self.obs
         for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
             env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))
         self.method.after_decision(self.obs, final_obs, done)
+        self._last_cut = self.count.env_steps
 
     # ---- evaluation ---------------------------------------------------------------------------
     def evaluate(self, mode: str = EVAL, episodes: int | None = None) -> EvalResult:
@@ -237,16 +289,18 @@ class Engine:
         self.seconds["eval"] += time.perf_counter() - start
         return result
 
-    def _eval_row(self, grid_step: int) -> None:
-        at_start = grid_step == 0
-        base_alone = at_start and self.method.uses_base
+    def evaluate_row(self, grid_step: int) -> None:
+        base_alone = grid_step == 0 and self.method.uses_base
         result = self.evaluate(EVAL_BASE if base_alone else EVAL)
-        extra = self.method.on_eval(self, result, grid_step)
-        row = {"env_step": grid_step, "env_steps_actual": self.env_steps, "decisions": self.decisions,
-               "updates": self.updates, "wall_time": round(self._wall(), 2),
+        extra = self.method.on_eval(result, grid_step, self.evaluate)
+        c = self.count
+        row = {"env_step": grid_step, "env_steps_actual": c.env_steps, "decisions": c.decisions,
+               "updates": c.updates, "wall_time": round(self._wall(), 2),
                "policy": "base" if base_alone else "learned", **result.metrics(), **extra}
         self.eval_rows.append(row)
-        self._write_csv("eval.csv", self.eval_rows)
+        self.store.write_evals(self.eval_rows)
+        self._tensorboard("eval", grid_step, {k: v for k, v in row.items() if k in ("success_once", "success_at_end",
+                                                                                  "return", "length") or k in extra})
         if self.progress:
             base = self.eval_rows[0]["success_once"]
             print(f"[{self.label}] step {grid_step}/{self.cfg.total_steps}: success {row['success_once']:.2f} "
@@ -263,100 +317,97 @@ class Engine:
             if step >= self.cfg.total_steps:
                 break
             step = self._grid_after(step)
-        self._write_csv("eval.csv", self.eval_rows)
+        self.store.write_evals(self.eval_rows)
         return self.summary()
 
     # ---- metrics ------------------------------------------------------------------------------
-    def _fresh_log_window(self) -> dict:
-        return {"success": [], "return": [], "length": [], "losses": {}, "updates": 0,
-                "env_steps": self.env_steps, "seconds": dict(self.seconds)}
+    def _new_window(self) -> LogWindow:
+        return LogWindow(env_steps=self.count.env_steps, seconds=dict(self.seconds))
 
     def _wall(self) -> float:
         return time.perf_counter() - self._wall_start
 
     def _sps(self) -> float:
-        return self.env_steps / max(self.seconds["collect"] + self.seconds["update"], 1e-9)
+        return self.count.env_steps / max(self.seconds["collect"] + self.seconds["update"], 1e-9)
 
     def base_seconds(self) -> float:
-        bases = [getattr(self.method, n, None) for n in ("base", "eval_base")]
-        return self.base_seconds_offset + sum(b.compute_seconds for b in bases if b is not None)
+        return self.base_seconds_offset + self.method.base_seconds()
 
-    def _log_row(self) -> None:
-        window = self._since_log
+    def log_row(self) -> None:
+        w, c = self.window, self.count
         values: dict[str, float] = {}
-        if window["success"]:
-            values.update(train_success=sum(window["success"]) / len(window["success"]),
-                          train_return=sum(window["return"]) / len(window["return"]),
-                          train_length=sum(window["length"]) / len(window["length"]),
-                          train_episodes=len(window["success"]))
-        if window["updates"]:
-            values.update({k: float(v) / window["updates"] for k, v in window["losses"].items()})
-        steps = self.env_steps - window["env_steps"]
-        spent = {k: self.seconds[k] - window["seconds"].get(k, 0.0) for k in self.seconds}
-        values.update(sps=steps / max(spent["collect"] + spent["update"], 1e-9),
+        if w.success:
+            values.update(train_success=sum(w.success) / len(w.success), train_return=sum(w.returns) / len(w.returns),
+                          train_length=sum(w.lengths) / len(w.lengths), train_episodes=len(w.success))
+        if w.updates:
+            values.update({k: float(v) / w.updates for k, v in w.losses.items()})
+        spent = {k: self.seconds[k] - w.seconds.get(k, 0.0) for k in self.seconds}
+        values.update(sps=(c.env_steps - w.env_steps) / max(spent["collect"] + spent["update"], 1e-9),
                       collect_seconds=self.seconds["collect"], update_seconds=self.seconds["update"],
                       eval_seconds=self.seconds["eval"], base_seconds=self.base_seconds(),
-                      updates=self.updates, buffer_size=len(self.buffer), **self.method.train_metrics())
+                      updates=c.updates, buffer_size=len(self.buffer), **self.method.train_metrics())
         wall = round(self._wall(), 2)
-        self.train_rows += [{"env_step": self.env_steps, "wall_time": wall, "key": k, "value": v}
+        self.train_rows += [{"env_step": c.env_steps, "wall_time": wall, "key": k, "value": v}
                             for k, v in values.items()]
-        self._write_csv("train.csv", self.train_rows)
-        self._since_log = self._fresh_log_window()
+        self.store.write_train(self.train_rows)
+        self._tensorboard("train", c.env_steps, values)
+        self.window = self._new_window()
 
-    def _write_csv(self, name: str, rows: list[dict]) -> None:
-        columns: list[str] = []
-        for row in rows:
-            columns += [k for k in row if k not in columns]
-        text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-        atomic_write(self.run_dir / name, text.getvalue())
+    def _tensorboard(self, section: str, step: int, values: dict) -> None:
+        if self.tb is not None:
+            for key, value in values.items():
+                self.tb.add_scalar(f"{section}/{key}", float(value), step)
+            self.tb.flush()
 
     def summary(self) -> dict:
         evals = self.eval_rows
-        learned = [r["success_once"] for r in evals]
-        return {"status": "done", "env_steps": self.env_steps, "updates": self.updates,
+        return {"status": "done", "env_steps": self.count.env_steps, "updates": self.count.updates,
                 "base_success": evals[0]["success_once"] if evals else None,
                 "final_success": evals[-1]["success_once"] if evals else None,
-                "best_success": max(learned) if learned else None,
+                "best_success": max(r["success_once"] for r in evals) if evals else None,
                 "wall_time": round(self._wall(), 1), "env_steps_per_s": round(self._sps(), 1),
                 "seconds": {k: round(v, 1) for k, v in self.seconds.items()} | {"base": round(self.base_seconds(), 1)}}
 
     # ---- checkpoints --------------------------------------------------------------------------
-    def checkpoint(self) -> None:
-        state = {
+    def checkpoint(self, cut: bool = True) -> None:
+        """Cut the training episodes (a resume restarts them) and save everything a resume needs."""
+        if cut:
+            self._cut_episodes()
+        agent = self.agent
+        self.store.save_checkpoint({
             "format": CHECKPOINT_FORMAT,
-            "counters": {"env_steps": self.env_steps, "decisions": self.decisions, "updates": self.updates,
-                         "pending": self.pending, "next_eval": self.next_eval,
-                         "next_checkpoint": self.next_checkpoint, "next_log": self.next_log},
+            "counters": dataclasses.asdict(self.count),
             "seconds": dict(self.seconds), "base_seconds": self.base_seconds(), "wall": self._wall(),
-            "agent": self.agent.state_dict() if self.agent else None,
-            "optimizers": {n: getattr(self.agent, n).state_dict() for n in
-                           ("actor_optim", "critic_optim", "entropy_optim")} if self.agent else None,
+            "agent": agent.state_dict() if agent else None,
+            "optimizers": {n: getattr(agent, n).state_dict() for n in
+                           ("actor_optim", "critic_optim", "entropy_optim")} if agent else None,
             "method": self.method.state_dict(),
             "rng": {"engine": self.generator.get_state(), "method": self.method.generator.get_state(),
                     "torch": torch.get_rng_state()},
             "env": self.env.state_dict(), "obs": self.obs,
             "buffer": self.buffer.state_dict() if self.buffer is not None and self.cfg.save_buffer else None,
             "eval_rows": self.eval_rows, "train_rows": self.train_rows,
-            "log_window": self._since_log,
-        }
-        self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ckpt_path.with_name(self.ckpt_path.name + ".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, self.ckpt_path)
+            "log_window": dataclasses.asdict(self.window),
+        })
 
-    def _resume(self) -> bool:
-        self._wall_before = 0.0
-        if not self.ckpt_path.exists():
+    def resume(self) -> bool:
+        """Restore the last checkpoint, if there is one, and rewrite the metrics from it (which
+        also repairs damaged metric files)."""
+        state = self.store.load_checkpoint()
+        if state is None:
             return False
-        state = torch.load(self.ckpt_path, map_location="cpu", weights_only=True)
+        if state.get("format") == 1:  # before the log window was a record
+            old = state["log_window"]
+            state["log_window"] = {"env_steps": old["env_steps"], "seconds": old["seconds"], "success": old["success"],
+                                   "returns": old["return"], "lengths": old["length"], "losses": old["losses"],
+                                   "updates": old["updates"]}
+        elif state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {state.get('format')} is not {CHECKPOINT_FORMAT}")
         if state["buffer"] is None and self.method.learns:
             print(f"[{self.label}] checkpoint has no replay buffer: resuming with an empty one "
                   "(not identical to an uninterrupted run)", file=sys.stderr)
-        for key, value in state["counters"].items():
-            setattr(self, key, value)
+        self.count = Counters(**state["counters"])
+        self._last_cut = self.count.env_steps
         self.seconds = dict(state["seconds"])
         self.base_seconds_offset = state["base_seconds"]
         self._wall_before = state["wall"]
@@ -372,8 +423,12 @@ class Engine:
         if state["buffer"] is not None:
             self.buffer.load_state_dict(state["buffer"])
         self.eval_rows, self.train_rows = state["eval_rows"], state["train_rows"]
-        window = state["log_window"]
-        self._since_log = dict(window)
+        self.window = LogWindow(**state["log_window"])
+        self._extend_grid()
+        if self.eval_rows:
+            self.store.write_evals(self.eval_rows)
+        if self.train_rows:
+            self.store.write_train(self.train_rows)
         # The checkpoint was taken right after every env began a new episode: begin them again.
         self.obs = self.env.reset_envs(list(range(self.env.num_envs)), self.env.current_seeds)
         if state["obs"] is not None and not torch.allclose(self.obs, state["obs"], atol=1e-5):
@@ -381,10 +436,10 @@ class Engine:
                   "the resumed run may differ from an uninterrupted one", file=sys.stderr)
         return True
 
-
-def atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
+    def _extend_grid(self) -> None:
+        """A finished run given more steps: its next evaluation and checkpoint follow the new budget."""
+        c, last = self.count, self.eval_rows[-1]["env_step"] if self.eval_rows else -1
+        if c.env_steps < self.cfg.total_steps and last < self.cfg.total_steps < c.next_eval:
+            c.next_eval = self.cfg.total_steps
+        while c.next_checkpoint <= c.env_steps:
+            c.next_checkpoint += self.cfg.checkpoint_every

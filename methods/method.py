@@ -1,17 +1,52 @@
-"""The method plugin interface and registry.
+"""The method interface and registry.
 
-A method is a small class on the shared engine's hooks (methods_spec sections 11-12): how it
-acts (behaviour selection, actor I/O, stored extras), the single critic-action map used for
-data, target and actor terms, optional overrides of the SAC target, critic and actor losses,
-and lifecycle callbacks (episode ends, evaluations, state for checkpoints). The engine owns
-envs, buffer, networks, updates, evaluation, metrics and checkpoints.
+A method is a small class on the shared engine (``methods.engine``): the engine owns envs,
+buffer, networks (``SACAgent``), updates, evaluation, metrics and checkpoints; a method says how
+to act and how its actions map into the SAC losses. Override only what differs.
 
-Register with ``@register_method``; external packages register through the ``bench.methods``
-entry-point group, and ``load_plugin(path)`` imports a user's file.
+**Declaring a method** (class attributes)
+
+| attribute | meaning |
+|---|---|
+| ``name``, ``description`` | registry name (``--method NAME``) and a one-line description |
+| ``Config`` | a dataclass of options with typed defaults; ``__post_init__`` validates (a ``ValueError`` becomes a one-line ``--set method.KEY`` error). ``--set method.KEY=V`` reaches every field |
+| ``uses_base`` / ``learns`` | needs a frozen base policy / trains anything at all |
+| ``ablations`` | ``{family: [(variant suffix, overrides), ...]}`` for ``bench run --ablation`` |
+| ``eval_metrics`` | extra columns of ``on_eval``'s rows that results and plots should keep |
+
+**Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
+is the method's RNG, checkpointed by the engine)
+
+| hook | called | must return |
+|---|---|---|
+| ``act(obs, mode, step)`` | each training decision (``WARMUP`` before learning starts, then ``EXPLORE``) | ``ActOut``: env actions (N, chunk, A), what to store as the actor's output, extras to store |
+| ``eval_act(obs, mode)`` | each evaluation env step (``EVAL``: the reported policy, deterministic; ``EVAL_BASE``: the base alone, for step 0; ``CURRICULUM``: the method's own) | (N, A) actions |
+| ``reset_eval(mask)`` | evaluation envs in ``mask`` start an episode | - |
+| ``observe(obs, active)`` | inside a chunk, after its first env step | - |
+| ``after_decision(next_obs, final_obs, done)`` | after each decision, before it is stored | extras at s' (dict of (N, width)) |
+| ``actor_input(obs, batch, next_state)`` | in every SAC update: the actor's input at s or s' | tensor |
+| ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
+| ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
+| ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
+| ``on_eval(result, step, evaluate)`` | after each reported evaluation; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum) | dict of extra row values |
+| ``train_metrics()`` | each training-log row | dict of floats |
+| ``resolved()`` | once, recorded in run.json | the option values actually used (defaults looked up) |
+| ``state_dict()`` / ``load_state_dict(state)`` | checkpoints | tensors and plain values |
+
+Sizes the engine builds networks and buffer from: ``actor_in_dim``, ``actor_out_dim``,
+``critic_action_dim`` and ``extra_fields()`` (``{name: width}`` of the extras ``act`` and
+``after_decision`` return).
+
+Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
+evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
+the base action at s and s' once per decision. Register with ``@register_method``; external
+packages register through the ``bench.methods`` entry-point group, and ``load_plugin(path)``
+imports a user's file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.metadata
 import importlib.util
 import sys
@@ -25,7 +60,7 @@ import torch
 from tasks.errors import BenchError, unknown_choice
 from tasks.registry import TaskSpec
 
-# What the engine asks for when it calls ``act``.
+# What the engine asks for when it calls ``act`` / ``eval_act``.
 WARMUP = "warmup"          # before learning starts: random exploration
 EXPLORE = "explore"        # collecting training data
 EVAL = "eval"              # the reported evaluation: deterministic
@@ -78,23 +113,28 @@ class NoOptions:
     pass
 
 
+Ablations = dict[str, list[tuple[str, tuple[str, ...]]]]
+
+
 class Method:
-    """Base class: a plain SAC agent acting on the raw observation. Override what differs."""
+    """Base class: a plain SAC agent acting on the raw observation."""
 
     name: ClassVar[str] = ""
-    Config: ClassVar[type] = NoOptions
-    uses_base: ClassVar[bool] = False  # needs a base policy
-    learns: ClassVar[bool] = True      # False: nothing is collected or trained (e.g. the base alone)
     description: ClassVar[str] = ""
+    Config: ClassVar[type] = NoOptions
+    uses_base: ClassVar[bool] = False
+    learns: ClassVar[bool] = True
+    ablations: ClassVar[Ablations] = {}
+    eval_metrics: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
         self.spec = ctx.spec
         self.obs_dim, self.act_dim, self.chunk = ctx.spec.obs_dim, ctx.spec.act_dim, ctx.chunk
         self.generator = ctx.generator
-        self.agent = None  # set by the engine once the networks exist (``attach``)
+        self.agent = None  # set by the engine once the networks exist
 
-    # ---- sizes the engine builds networks and buffer from -------------------------------------
+    # ---- sizes ----------------------------------------------------------------------------------
     @property
     def actor_in_dim(self) -> int:
         return self.obs_dim
@@ -108,58 +148,43 @@ class Method:
         return self.actor_out_dim
 
     def extra_fields(self) -> dict[str, int]:
-        """Extra per-transition fields and widths the buffer must keep."""
         return {}
-
-    def attach(self, agent) -> None:
-        self.agent = agent
 
     # ---- acting -------------------------------------------------------------------------------
     def act(self, obs: torch.Tensor, mode: str, step: int) -> ActOut:
-        """A decision for every env at ``obs``. ``step`` counts decisions summed over envs (the
-        unit of the official code's schedules)."""
+        """``step`` counts decisions summed over envs (the unit of the official code's schedules)."""
         out = self.policy_output(obs, mode)
         return ActOut(out.view(len(obs), self.chunk, self.act_dim), out)
 
     def policy_output(self, obs: torch.Tensor, mode: str, actor_in: torch.Tensor | None = None) -> torch.Tensor:
-        """The learned actor's output: uniform before learning starts, sampled while exploring,
-        tanh(mean) when evaluating."""
-        n = len(obs)
+        """The learned actor's output: uniform in WARMUP, sampled in EXPLORE, tanh(mean) otherwise."""
         if mode == WARMUP:
-            return torch.rand(n, self.actor_out_dim, generator=self.generator) * 2 - 1
-        x = obs if actor_in is None else actor_in
+            return torch.rand(len(obs), self.actor_out_dim, generator=self.generator) * 2 - 1
         with torch.no_grad():
-            out, _ = self.agent.actor(x, self.generator, deterministic=mode != EXPLORE)
+            out, _ = self.agent.actor(obs if actor_in is None else actor_in, self.generator,
+                                      deterministic=mode != EXPLORE)
         return out
 
     def eval_act(self, obs: torch.Tensor, mode: str) -> torch.Tensor:
-        """(N, act_dim): one env step of evaluation (``EVAL``, ``EVAL_BASE`` or ``CURRICULUM``)."""
         return self.act(obs, mode, 0).action[:, 0]
 
+    def reset_eval(self, mask: torch.Tensor) -> None:
+        pass
+
     def observe(self, obs: torch.Tensor, active: torch.Tensor) -> None:
-        """Observations inside a chunk (after its first env step), for envs still running."""
+        pass
 
     def after_decision(self, next_obs: torch.Tensor, final_obs: torch.Tensor, done: torch.Tensor) -> dict:
-        """Called after every training decision, before it is stored. ``next_obs`` is what the next
-        decision acts on (new episodes already begun where ``done``); ``final_obs`` is each
-        episode's true last observation. Reset per-episode state of ``done`` envs here, and
-        return extras that belong to s' (e.g. the base action there)."""
+        """``next_obs`` is what the next decision acts on (new episodes already begun where
+        ``done``); ``final_obs`` is each episode's true last observation."""
         return {}
 
-    def reset_eval(self, mask: torch.Tensor) -> None:
-        """Evaluation envs in ``mask`` start a new episode."""
-
-    # ---- SAC hooks ------------------------------------------------------------------------------
+    # ---- SAC maps and losses --------------------------------------------------------------------
     def actor_input(self, obs: torch.Tensor, batch: dict, next_state: bool) -> torch.Tensor:
         return obs
 
     def critic_action(self, actor_out: torch.Tensor, batch: dict, next_state: bool) -> torch.Tensor:
-        """The one map from actor output (+ stored extras) to the critic's action input, used
-        for data (stored actor_out), target (at s') and actor terms alike."""
         return actor_out
-
-    def td_target(self, agent, batch: dict, beta: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        return agent.sac_target(batch, self, beta, generator)
 
     def critic_loss_extra(self, agent, batch: dict, generator: torch.Generator) -> torch.Tensor | float:
         return 0.0
@@ -168,22 +193,114 @@ class Method:
         return default
 
     # ---- lifecycle ------------------------------------------------------------------------------
-    def on_episodes(self, episodes: list) -> None:
-        """Training episodes that finished in the last decision."""
-
-    def on_eval(self, engine, result, step: int) -> dict:
-        """After each reported evaluation; returns extra metrics for its row."""
+    def on_eval(self, result, step: int, evaluate: Callable) -> dict:
         return {}
 
     def train_metrics(self) -> dict[str, float]:
-        """Extra training metrics for the log (e.g. the exploration probability)."""
         return {}
+
+    def resolved(self) -> dict:
+        return {}
+
+    def base_seconds(self) -> float:
+        """Seconds spent in base-policy forward passes (the engine's time split)."""
+        return 0.0
 
     def state_dict(self) -> dict:
         return {}
 
     def load_state_dict(self, state: dict) -> None:
         pass
+
+
+class BasePolicyMethod(Method):
+    """A method that owns a frozen base policy: one for the training envs, one for the
+    evaluation envs (each keeps its own per-env history), and the evaluation bookkeeping for
+    chunked bases (the learned part is queried when an env starts a base chunk)."""
+
+    uses_base = True
+
+    def __init__(self, cfg, ctx: MethodContext):
+        super().__init__(cfg, ctx)
+        if ctx.make_base is None:
+            raise BenchError(f"method {self.name!r} needs a base policy")
+        self.base = ctx.make_base(ctx.num_envs, ctx.seed)
+        self.eval_base = ctx.make_base(ctx.eval_envs, ctx.seed + 7919)
+        self._eval_out = torch.zeros(ctx.eval_envs, self.chunk, self.act_dim)  # per-env chunk of actor output
+        self._eval_pos = torch.zeros(ctx.eval_envs, dtype=torch.long)
+
+    def reset_eval(self, mask: torch.Tensor) -> None:
+        self.eval_base.reset(mask)
+        self._eval_pos[mask] = 0
+
+    def eval_step(self, obs: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One evaluation env step: (base action (N, A), this step's actor output (N, A), or None
+        for ``EVAL_BASE``)."""
+        base = self.eval_base.act(obs)
+        if mode == EVAL_BASE:
+            return base, None
+        started = self.eval_base.chunk_started
+        if started.any():
+            chunk = self.eval_base.current_chunk()[started].flatten(1)
+            self._eval_out[started] = self.eval_output(obs[started], chunk, mode).view(-1, self.chunk, self.act_dim)
+            self._eval_pos[started] = 0
+        out = self._eval_out[torch.arange(len(obs)), self._eval_pos.clamp(max=self.chunk - 1)]
+        self._eval_pos += 1
+        return base, out
+
+    def eval_output(self, obs: torch.Tensor, base_chunk: torch.Tensor, mode: str) -> torch.Tensor:
+        """The actor's output for a new chunk during evaluation."""
+        return self.policy_output(obs, mode)
+
+    def base_seconds(self) -> float:
+        return self.base.compute_seconds + self.eval_base.compute_seconds
+
+    def state_dict(self) -> dict:
+        return {"base": self.base.state_dict(), "eval_base": self.eval_base.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.base.load_state_dict(state["base"])
+        self.eval_base.load_state_dict(state["eval_base"])
+
+
+class ResidualMethod(BasePolicyMethod):
+    """A base-policy method whose critic needs the base action at s and s' (stored as ``base``
+    and ``base_next``). The base action at s' is computed once and reused as the next
+    decision's base action, so the stored ``base_next`` is exactly what the base did there (at
+    an episode's end, a fresh chunk at the true final observation)."""
+
+    def __init__(self, cfg, ctx: MethodContext):
+        super().__init__(cfg, ctx)
+        self._next_base: torch.Tensor | None = None  # (N, chunk*A): the base's chunk at the current obs
+
+    def extra_fields(self) -> dict[str, int]:
+        return {"base": self.chunk * self.act_dim, "base_next": self.chunk * self.act_dim}
+
+    def base_chunk(self, obs: torch.Tensor) -> torch.Tensor:
+        """(N, chunk*A): the training base's chunk at ``obs`` (computed once per decision)."""
+        if self._next_base is None:
+            self.base.act(obs)
+            self._next_base = self.base.current_chunk().flatten(1).clone()
+        return self._next_base
+
+    def observe(self, obs: torch.Tensor, active: torch.Tensor) -> None:
+        self.base.act(obs, active)
+
+    def after_decision(self, next_obs, final_obs, done) -> dict:
+        base_next = torch.empty(len(next_obs), self.chunk * self.act_dim)
+        if done.any():
+            base_next[done] = self.base.peek_chunk(final_obs, done).flatten(1)
+        self.base.reset(done)
+        self._next_base = None
+        base_next[~done] = self.base_chunk(next_obs)[~done]
+        return {"base_next": base_next}
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "next_base": self._next_base}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self._next_base = state["next_base"]
 
 
 # ---- registry ---------------------------------------------------------------------------------
@@ -220,22 +337,28 @@ def _discover() -> None:
             print(f"bench: warning: plugin {entry.name} ({entry.value}) failed to load: {error}", file=sys.stderr)
 
 
-def load_plugin(path: str | Path) -> None:
-    """Import a Python file that registers methods (``--plugin``)."""
+def load_plugin(path: str | Path) -> dict:
+    """Import a Python file that registers methods (``--plugin``); returns {path, sha256, methods}."""
     path = Path(path)
     if not path.is_file():
         raise BenchError(f"plugin file not found: {path}")
-    name = f"bench_plugin_{path.stem}_{abs(hash(str(path.resolve())))}"
-    if name in sys.modules:
-        return
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except Exception as error:
-        del sys.modules[name]
-        raise BenchError(f"plugin {path} failed to import: {type(error).__name__}: {error}") from None
+    source = path.read_bytes()
+    record = {"path": str(path.resolve()), "sha256": hashlib.sha256(source).hexdigest()}
+    # a name stable across processes (pickling by SLURM, reruns), unique per file and content
+    name = f"bench_plugin_{path.stem}_{hashlib.sha1(record['path'].encode()).hexdigest()[:10]}"
+    before = set(_METHODS)
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        try:
+            spec.loader.exec_module(module)
+        except Exception as error:
+            del sys.modules[name]
+            raise BenchError(f"plugin {path} failed to import: {type(error).__name__}: {error}") from None
+    record["methods"] = sorted(set(_METHODS) - before) or sorted(
+        n for n, c in _METHODS.items() if c.__module__ == name)
+    return record
 
 
 def get_method(name: str) -> type[Method]:
@@ -250,79 +373,14 @@ def list_methods() -> list[type[Method]]:
     return [_METHODS[k] for k in sorted(_METHODS)]
 
 
-class BaseDrivenMethod(Method):
-    """A method built around a frozen base policy.
+def all_ablations() -> dict[str, list[str]]:
+    """{ablation family: names of the methods that declare it}."""
+    families: dict[str, list[str]] = {}
+    for cls in list_methods():
+        for family in cls.ablations:
+            families.setdefault(family, []).append(cls.name)
+    return families
 
-    It keeps two ``FrozenPolicy`` instances (training and evaluation envs have their own
-    histories), computes the base action at s' once per decision and reuses it as the next
-    decision's base action (so the stored ``base_next`` is exactly the action the base took
-    there; at an episode's end it is a fresh chunk at the final observation), and runs chunked
-    bases decision by decision in training and step by step in evaluation.
-    """
 
-    uses_base = True
-
-    def __init__(self, cfg, ctx: MethodContext):
-        super().__init__(cfg, ctx)
-        if ctx.make_base is None:
-            raise BenchError(f"method {self.name!r} needs a base policy")
-        self.base = ctx.make_base(ctx.num_envs, ctx.seed)
-        self.eval_base = ctx.make_base(ctx.eval_envs, ctx.seed + 7919)
-        self._next_base: torch.Tensor | None = None  # (N, chunk*A): the base's chunk at the current obs
-        k = self.chunk
-        self._eval_out = torch.zeros(ctx.eval_envs, k, self.act_dim)  # per-env chunk of actor output
-        self._eval_pos = torch.zeros(ctx.eval_envs, dtype=torch.long)
-
-    def extra_fields(self) -> dict[str, int]:
-        return {"base": self.chunk * self.act_dim, "base_next": self.chunk * self.act_dim}
-
-    def base_chunk(self, obs: torch.Tensor) -> torch.Tensor:
-        """(N, chunk*A): the training base's chunk at ``obs`` (computed once per decision)."""
-        if self._next_base is None:
-            self.base.act(obs)
-            self._next_base = self.base.current_chunk().flatten(1).clone()
-        return self._next_base
-
-    def observe(self, obs: torch.Tensor, active: torch.Tensor) -> None:
-        self.base.act(obs, active)
-
-    def after_decision(self, next_obs, final_obs, done) -> dict:
-        base_next = torch.empty(len(next_obs), self.chunk * self.act_dim)
-        if done.any():
-            base_next[done] = self.base.peek_chunk(final_obs, done).flatten(1)
-        self.base.reset(done)
-        self._next_base = None
-        base_next[~done] = self.base_chunk(next_obs)[~done]
-        return {"base_next": base_next}
-
-    def reset_eval(self, mask: torch.Tensor) -> None:
-        self.eval_base.reset(mask)
-        self._eval_pos[mask] = 0
-
-    def eval_step(self, obs: torch.Tensor, mode: str) -> torch.Tensor:
-        """One env step of evaluation: (base action (N, A), actor output for this step (N, A)
-        or None). The actor is queried when an env starts a base chunk, with that chunk."""
-        base = self.eval_base.act(obs)
-        if mode == EVAL_BASE:
-            return base, None
-        started = self.eval_base.chunk_started
-        if started.any():
-            chunk = self.eval_base.current_chunk()[started].flatten(1)
-            self._eval_out[started] = self.eval_output(obs[started], chunk, mode).view(-1, self.chunk, self.act_dim)
-            self._eval_pos[started] = 0
-        out = self._eval_out[torch.arange(len(obs)), self._eval_pos.clamp(max=self.chunk - 1)]
-        self._eval_pos += 1
-        return base, out
-
-    def eval_output(self, obs: torch.Tensor, base_chunk: torch.Tensor, mode: str) -> torch.Tensor:
-        """The actor's output for a new chunk during evaluation."""
-        return self.policy_output(obs, mode)
-
-    def state_dict(self) -> dict:
-        return {"base": self.base.state_dict(), "eval_base": self.eval_base.state_dict(),
-                "next_base": self._next_base}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.base.load_state_dict(state["base"])
-        self.eval_base.load_state_dict(state["eval_base"])
-        self._next_base = state["next_base"]
+def all_eval_metrics() -> tuple[str, ...]:
+    return tuple(dict.fromkeys(m for cls in list_methods() for m in cls.eval_metrics))

@@ -7,8 +7,9 @@ tuning. The Polyak update is one fused foreach op, the actor loss goes through d
 critic weights, and nothing in an update waits on the host: losses stay tensors until the
 engine logs them.
 
-Methods customise the update through hooks on ``methods.method.Method`` (actor input,
-critic action map, target, extra critic loss, actor loss), never by copying it.
+Methods customise the update through hooks on ``methods.method.Method`` (actor input, critic
+action map, extra critic loss, actor loss), never by copying it; the agent calls the hooks, the
+hooks never call back into the update.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class SACConfig:
         target_entropy: None means -(actor output dim).
         log_std_min / log_std_max: range the log-std head is squashed into.
         buffer_size: replay capacity in decisions; None keeps every transition of the run.
+        entropy_backup: subtract beta log pi(a'|s') in the TD target (SAC; off for DDPG-style
+            methods such as ROT and FISH).
     """
 
     gamma: float = 0.97
@@ -60,6 +63,7 @@ class SACConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     buffer_size: int | None = None
+    entropy_backup: bool = True
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -176,7 +180,7 @@ class SACAgent(nn.Module):
         cfg = self.cfg
         beta = self.entropy_coef
         with torch.no_grad():
-            target = method.td_target(self, batch, beta, generator)
+            target = self.sac_target(batch, method, beta, generator)
         q_data = self.q(batch["obs"], method.critic_action(batch["actor_out"], batch, next_state=False))
         critic_loss = F.mse_loss(q_data, target.expand_as(q_data), reduction="none").mean(1).sum()
         critic_loss = critic_loss + method.critic_loss_extra(self, batch, generator)
@@ -209,11 +213,11 @@ class SACAgent(nn.Module):
                 "actor_grad_norm": actor_grad.detach()}
 
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
-                   generator: torch.Generator, entropy_backup: bool = True) -> torch.Tensor:
+                   generator: torch.Generator) -> torch.Tensor:
         """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')); one gamma per
         decision, so per chunk for chunked bases (as the official code)."""
         next_out, next_log_prob = self.actor(method.actor_input(batch["next_obs"], batch, next_state=True), generator)
         q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True).min(0).values
-        if entropy_backup:
+        if self.cfg.entropy_backup:
             q_next = q_next - beta * next_log_prob
         return batch["reward"] + self.cfg.gamma * (1 - batch["terminated"]) * q_next

@@ -4,11 +4,11 @@ Nothing is collected or trained; the engine evaluates it once at step 0 and reco
 result at every evaluation step of the run's grid (the policy never changes).
 """
 
-from methods.method import EVAL_BASE, BaseDrivenMethod, register_method
+from methods.method import EVAL_BASE, BasePolicyMethod, register_method
 
 
 @register_method
-class BaseOnly(BaseDrivenMethod):
+class BaseOnly(BasePolicyMethod):
     name = "base"
     learns = False
     description = "the frozen base policy alone"

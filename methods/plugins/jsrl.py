@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from methods.method import CURRICULUM, EVAL, EVAL_BASE, ActOut, BaseDrivenMethod, register_method
+from methods.method import CURRICULUM, EVAL, EVAL_BASE, ActOut, BasePolicyMethod, register_method
 
 
 @dataclass
@@ -38,10 +38,11 @@ class JSRLConfig:
 
 
 @register_method
-class JSRL(BaseDrivenMethod):
+class JSRL(BasePolicyMethod):
     name = "jsrl"
     Config = JSRLConfig
     description = "Jump-Start RL: the base guides the first h steps, a new SAC policy the rest"
+    eval_metrics = ("jsrl_h", "jsrl_combined_success")
 
     def __init__(self, cfg: JSRLConfig, ctx):
         super().__init__(cfg, ctx)
@@ -52,9 +53,6 @@ class JSRL(BaseDrivenMethod):
         self.successes: deque[float] = deque(maxlen=cfg.window)
         self.best: float | None = None
         self.tolerated = 0.0
-
-    def extra_fields(self):
-        return {}
 
     @property
     def horizon(self) -> int:
@@ -102,13 +100,13 @@ class JSRL(BaseDrivenMethod):
             self._eval_out[start] = self.policy_output(obs[start], EVAL).view(-1, self.chunk, self.act_dim)
         return self._eval_out[torch.arange(len(obs)), pos].clone()
 
-    def on_eval(self, engine, result, step):
+    def on_eval(self, result, step, evaluate):
         if step == 0:  # the base alone: h0 = mean length of its successful episodes, in decisions
             lengths = result.successful_lengths()
             mean_len = sum(lengths) / len(lengths) if lengths else self.spec.horizon
             self.h = max(0, round(mean_len / self.chunk))
             return {"jsrl_h": self.h}
-        curriculum = engine.evaluate(CURRICULUM, self.cfg.curriculum_episodes)
+        curriculum = evaluate(CURRICULUM, self.cfg.curriculum_episodes)
         self.successes.append(curriculum.success_once)
         moved = False
         if len(self.successes) == self.successes.maxlen:

@@ -13,22 +13,56 @@ the whole action and replaces the base where m = 1), ``progressive`` (off: m = 1
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import torch
 
-from methods.method import EXPLORE, WARMUP, ActOut, BaseDrivenMethod, register_method
+from methods.method import EXPLORE, WARMUP, ActOut, ResidualMethod, register_method
 
 ACTOR_INPUTS = ("obs", "obs+base_action")
 CRITIC_INPUTS = ("sum", "concat", "res")
-GENERIC_HPARAMS = (100_000, 0.1)  # H, alpha for tasks and bases the paper gives none for
+
+# (H, alpha) per task and base architecture: the paper's appendix table ``tab:hp`` (H in decisions).
+PAPER_HPARAMS = {
+    "maniskill/StackCube": {"bet": (1_000_000, 0.03)},
+    "maniskill/PegInsertionSide": {"bet": (8_000_000, 0.3), "diffusion": (30_000, 0.1)},
+    "maniskill/TurnFaucet": {"bet": (500_000, 0.2), "diffusion": (100_000, 0.1)},
+    "maniskill/PushChair": {"bet": (4_000_000, 0.2), "diffusion": (300_000, 0.2)},
+    "adroit/Door": {"bet": (100_000, 0.3)},
+    "adroit/Pen": {"bet": (100_000, 0.3), "diffusion": (100_000, 0.2)},
+    "adroit/Hammer": {"bet": (100_000, 0.3), "diffusion": (100_000, 0.1)},
+    "adroit/Relocate": {"bet": (100_000, 0.2), "diffusion": (300_000, 0.1)},
+}
+GENERIC_HPARAMS = (100_000, 0.1)  # tasks the paper gives none for
+
+
+def paper_hparams(task: str, arch: str | None, chunked: bool) -> tuple[int, float]:
+    """(H, alpha) the paper uses for ``task`` with this base; a chunked base without its own
+    entry takes Diffusion Policy's, any other BeT's (the paper's two base families)."""
+    table = PAPER_HPARAMS.get(task, {})
+    return table.get(arch) or table.get("diffusion" if chunked else "bet") or GENERIC_HPARAMS
+
+
+ALPHA_GRID = (0.01, 0.03, 0.1, 0.3, 0.5)
+H_GRID = (0, 30_000, 100_000, 300_000, 1_000_000)
+ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
+    "components": [(f"residual={int(r)}-progressive={int(p)}-bounded={int(b)}",
+                    (f"method.residual={r}", f"method.progressive={p}", f"method.bounded={b}"))
+                   for r, p, b in itertools.product([True, False], repeat=3)],
+    "alpha": [(f"alpha={a}", (f"method.alpha={a}",)) for a in ALPHA_GRID],
+    "H": [(f"H={h}", (f"method.H={h}",)) for h in H_GRID],
+    "alpha_H": [(f"alpha={a}-H={h}", (f"method.alpha={a}", f"method.H={h}")) for a in ALPHA_GRID for h in H_GRID],
+    "actor_input": [(f"actor_input={v}", (f"method.actor_input={v}",)) for v in ACTOR_INPUTS],
+    "critic_input": [(f"critic_input={v}", (f"method.critic_input={v}",)) for v in CRITIC_INPUTS],
+}
 
 
 @dataclass
 class DecoratorConfig:
     """Args:
-    alpha: bound of the residual (None: the task registry's paper value for this base).
-    H: steps (decisions over all envs) until the residual is always used (None: registry).
+    alpha: bound of the residual (None: the paper's value for this task and base).
+    H: steps (decisions over all envs) until the residual is always used (None: the paper's).
     actor_input: ``obs`` or ``obs+base_action``.
     critic_input: the critic's action: ``sum`` (a_base + alpha a_res), ``concat`` ([a_res, a_base])
         or ``res`` (a_res).
@@ -57,16 +91,16 @@ class DecoratorConfig:
 
 
 @register_method
-class PolicyDecorator(BaseDrivenMethod):
+class PolicyDecorator(ResidualMethod):
     name = "policy_decorator"
     Config = DecoratorConfig
     description = "residual SAC with bounded residuals and progressive exploration (Yuan et al. 2025)"
+    ablations = ABLATIONS
+    eval_metrics = ("residual_abs",)
 
     def __init__(self, cfg: DecoratorConfig, ctx):
         super().__init__(cfg, ctx)
-        paper = ctx.spec.decorator_hparams.get(ctx.base_arch) or ctx.spec.decorator_hparams.get(
-            "diffusion" if self.chunk > 1 else "bet")
-        default_H, default_alpha = (paper.H, paper.alpha) if paper else GENERIC_HPARAMS
+        default_H, default_alpha = paper_hparams(ctx.spec.id, ctx.base_arch, self.chunk > 1)
         self.H = default_H if cfg.H is None else cfg.H
         alpha = default_alpha if cfg.alpha is None else cfg.alpha
         self.alpha = alpha if cfg.bounded else 1.0
@@ -122,7 +156,7 @@ class PolicyDecorator(BaseDrivenMethod):
         self._eval_abs.append(out.abs().mean())
         return out
 
-    def on_eval(self, engine, result, step):
+    def on_eval(self, result, step, evaluate):
         """Reports the mean |deterministic residual| (before alpha) seen in the evaluation."""
         value = float(torch.stack(self._eval_abs).mean()) if self._eval_abs else 0.0
         self._eval_abs = []
@@ -162,6 +196,7 @@ class ResidualConfig:
 class ResidualRL(PolicyDecorator):
     name = "residual_rl"
     Config = ResidualConfig
+    ablations = {k: ABLATIONS[k] for k in ("actor_input", "critic_input")}
     description = "residual SAC without bound or schedule (Johannink et al. 2019, Silver et al. 2018)"
 
     def __init__(self, cfg: ResidualConfig, ctx):

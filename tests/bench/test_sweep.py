@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from bench.executors import LocalPool
-from bench.results import align, is_live, load_results, run_state, run_table
+from bench.results import align, load_results, run_table
+from bench.rundir import inspect, is_held
 from bench.sweep import ablation_points, expand
 from bench.tables import render, summary
 from tasks.errors import BenchError
@@ -43,14 +44,25 @@ def test_all_tasks_lists_unavailable_ones_as_skipped():
 
 
 def test_ablation_grids():
-    components = ablation_points("components")
+    components = ablation_points("policy_decorator", "components")
     assert len(components) == 8 and len({o for _, o in components}) == 8
-    assert len(ablation_points("critic_input")) == 3 and len(ablation_points("actor_input")) == 2
+    assert len(ablation_points("policy_decorator", "critic_input")) == 3
+    assert len(ablation_points("residual_rl", "actor_input")) == 2
     specs, _ = expand("policy_decorator", "adroit/Door", 2, ablation="alpha")
     assert len(specs) == 5 * 2
     assert {s.overrides[-1] for s in specs} == {f"method.alpha={a}" for a in (0.01, 0.03, 0.1, 0.3, 0.5)}
     with pytest.raises(BenchError, match="unknown ablation"):
-        ablation_points("gamma")
+        ablation_points("policy_decorator", "gamma")
+    with pytest.raises(BenchError, match="declared by policy_decorator, not residual_rl"):
+        ablation_points("residual_rl", "alpha")
+    # an ablation keeps the methods that declare it; METHOD:key=value reaches one method only
+    specs, _ = expand("policy_decorator,residual_rl,jsrl", "adroit/Door", 1, ablation="critic_input",
+                      overrides=["policy_decorator:method.H=20000", "sac.batch_size=64"])
+    assert {s.method for s in specs} == {"policy_decorator", "residual_rl"} and len(specs) == 6
+    assert all(("method.H=20000" in s.overrides) == (s.method == "policy_decorator") for s in specs)
+    assert all("sac.batch_size=64" in s.overrides for s in specs)
+    with pytest.raises(BenchError, match="not one of this sweep's methods"):
+        expand("residual_rl", "adroit/Door", 1, overrides=["policy_decorator:method.H=1"])
     with pytest.raises(BenchError, match="did you mean 'jsrl'"):
         expand("jsr", "adroit/Door", 1)
 
@@ -129,21 +141,20 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     for f in (tmp_path / "adroit/Door/policy_decorator/bet/seed=3").iterdir():
         os.utime(f, (old, old))
     assert "stale" in set(run_table(tmp_path).status)
-    # on this host the run's process is checked: a pid that is not a bench process is a killed run
-    info_path = tmp_path / "adroit/Door/policy_decorator/bet/seed=3/run.json"
-    info = json.loads(info_path.read_text())
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "bench", "train", "--out",
-                             str(tmp_path / "adroit/Door/policy_decorator/bet/seed=3")])
-    info_path.write_text(json.dumps({**info, "pid": proc.pid, "provenance": {"host": socket.gethostname()}}))
-    deadline = time.time() + 20
-    while str(info_path.parent).encode() not in Path(f"/proc/{proc.pid}/cmdline").read_bytes():
-        assert time.time() < deadline  # the child has not exec'd yet
-        time.sleep(0.01)
+    # on this host the run's lock is checked: a process holding it is running, a killed one released it
+    run_dir = tmp_path / "adroit/Door/policy_decorator/bet/seed=3"
+    info_path = run_dir / "run.json"
+    info_path.write_text(json.dumps({**json.loads(info_path.read_text()), "provenance": {"host": socket.gethostname()}}))
+    assert set(run_table(tmp_path).status) == {"done", "killed"}
+    proc = subprocess.Popen([sys.executable, "-c", "import sys, time; from bench.rundir import RunLock; "
+                             "RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(60)",
+                             str(run_dir)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
     assert set(run_table(tmp_path).status) == {"done", "running"}
-    assert is_live(info_path.parent)  # a sweep started now would not run it a second time
+    assert is_held(run_dir)  # a sweep started now would not run it a second time
     proc.kill()
     proc.wait()
-    assert set(run_table(tmp_path).status) == {"done", "killed"} and not is_live(info_path.parent)
+    assert set(run_table(tmp_path).status) == {"done", "killed"} and not is_held(run_dir)
 
 
 def test_empty_or_partial_results_give_a_clear_message(tmp_path):
@@ -161,7 +172,7 @@ def test_empty_or_partial_results_give_a_clear_message(tmp_path):
     (run / "run.json").write_text(json.dumps({"task": "adroit/Door", "method": "jsrl", "seed": 0, "status": "running"}))
     out = bench("plot", str(tmp_path / "partial"))
     assert out.returncode == 2 and "none has evaluated" in out.stderr
-    assert run_state(run) == ("running", None)
+    assert (inspect(run).status, inspect(run).error) == ("running", None)  # another host's (none named), fresh
     # runs the sweep asked for but that have not started are counted as pending
     specs, _ = expand("jsrl", "adroit/Door", 2)
     (tmp_path / "partial" / "sweep.json").write_text(json.dumps({"runs": [s.train_args(tmp_path / "partial")
@@ -210,14 +221,15 @@ def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_
     from bench.sweep import ALPHA_GRID, H_GRID
 
     steps = np.array([0, 100, 200])
-    variants = ([f"bet-{suffix}" for kind in ("alpha", "H", "components") for suffix, _ in ablation_points(kind)]
+    variants = ([f"bet-{suffix}" for kind in ("alpha", "H", "components")
+                 for suffix, _ in ablation_points("policy_decorator", kind)]
                 + ["bet"])
     for task in ("adroit/Door", "maniskill/StackCube"):
         for v, variant in enumerate(variants):
             for seed in range(2):
                 write_run(tmp_path / task / "policy_decorator" / variant / f"seed={seed}", task,
                           "policy_decorator", seed, np.array([0.4, 0.5, 0.4 + 0.01 * v]), steps)
-    grid = [f"bet-{suffix}" for suffix, _ in ablation_points("alpha_H")]
+    grid = [f"bet-{suffix}" for suffix, _ in ablation_points("policy_decorator", "alpha_H")]
     for i, variant in enumerate(grid):  # the 2-D grid: final success i / 100 at point i
         for seed in range(2):
             write_run(tmp_path / "adroit/Door/policy_decorator" / variant / f"seed={seed}", "adroit/Door",

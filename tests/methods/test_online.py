@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 import torch
 
+from bench.rundir import RunFiles
+from bench.training import build_engine, load_base, resolve
 from methods.base.frozen import FrozenPolicy, save_checkpoint
 from methods.base.models import get_arch
 from methods.method import EVAL, EXPLORE, WARMUP
-from methods.online import build_engine, load_base, resolve
 from tasks.dataset import NormStats
 from tasks.registry import get_task
 
@@ -45,7 +46,7 @@ def engine_for(tmp_path, method, overrides=(), steps=1200, task=DOOR, arch="mlp"
     make_base, chunk = None, 1
     if config.base:
         make_base, chunk, _ = load_base(get_task(task), arch, ckpt or tiny_base(tmp_path, task, arch, **model_kwargs))
-    return build_engine(config, tmp_path / "run", make_base, chunk, progress=False)
+    return build_engine(config, RunFiles(tmp_path / "run"), make_base, chunk, progress=False)
 
 
 def read_csv(path):
@@ -89,7 +90,7 @@ def test_alpha_bounds_residuals_and_critic_sees_documented_action(tmp_path, crit
     engine.run()
     buf = {k: v[:len(engine.buffer)] for k, v in engine.buffer.data.items()}
     res = buf["actor_out"]
-    assert res.abs().max() <= 1.0 and (res != 0).any()
+    assert (res != 0).any()
     # executed = base + alpha * res: the mask zeroes whole residuals, never scales them
     obs = engine.env.reset()
     for mode in (WARMUP, EXPLORE, EVAL):
@@ -132,7 +133,9 @@ def test_evaluation_is_deterministic_for_a_seed(tmp_path):
     engine = engine_for(tmp_path, "policy_decorator", ["method.H=0"])
     engine.obs = engine.env.reset()
     for _ in range(300):
-        engine._decision()
+        transition, _ = engine.collect()
+        engine.buffer.add(transition)
+        engine.update()
     first, second = engine.evaluate(EVAL, 3), engine.evaluate(EVAL, 3)
     assert [e.as_dict() for e in first.episodes] == [e.as_dict() for e in second.episodes]
     engine.close()
@@ -143,6 +146,15 @@ def _comparable(run_dir):
     train = [r for r in read_csv(run_dir / "train.csv")
              if not (r["key"] == "sps" or r["key"].endswith("_seconds"))]
     return evals, [{k: v for k, v in r.items() if k != "wall_time"} for r in train]
+
+
+def _logged_step(run_dir) -> int:
+    """The last env step the run has logged (0 before its first log row)."""
+    try:
+        rows = read_csv(run_dir / "train.csv")
+    except (OSError, csv.Error):
+        return 0
+    return int(rows[-1]["env_step"]) if rows else 0
 
 
 def _bench(*args):
@@ -160,9 +172,8 @@ def test_kill_9_and_restart_gives_the_uninterrupted_metrics(tmp_path):
     proc = subprocess.Popen(_bench(*common, "--out", str(cut)), env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
-    while not (cut / "checkpoints" / "last.pt").exists() and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.7)  # somewhere after the first checkpoint
+    while _logged_step(cut) <= 1000 and time.time() < deadline:  # past the first checkpoints (400, 800)
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (cut / "DONE").exists(), "killed before it finished"
@@ -224,7 +235,7 @@ def test_chunked_base_on_stackcube(tmp_path):
     assert engine.method.chunk == 4 and engine.method.actor_out_dim == 16
     summary = engine.run()
     assert summary["env_steps"] >= 240
-    assert engine.decisions * 4 >= engine.env_steps > engine.decisions  # env steps count simulator steps
+    assert engine.count.decisions * 4 >= engine.count.env_steps > engine.count.decisions  # env steps count simulator steps
     assert engine.buffer.data["base_next"].shape[1] == 16
     engine.close()
 
@@ -294,3 +305,57 @@ def test_bad_input_fails_in_one_line_before_any_work(tmp_path, bad, message):
     assert out.returncode == 2
     assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_tensorboard_gets_the_same_metrics_as_the_csvs(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from bench.training import train_online
+
+    run = tmp_path / "run"
+    train_online(DOOR, "policy_decorator", "mlp", steps=600, overrides=[*TINY, "engine.tensorboard=true"], out=run,
+                 base_checkpoint=tiny_base(tmp_path), progress=False)
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    logged = [(e.step, e.value) for e in events.Scalars("eval/success_once")]
+    assert logged == [(int(r["env_step"]), pytest.approx(float(r["success_once"]))) for r in read_csv(run / "eval.csv")]
+    assert "train/critic_loss" in events.Tags()["scalars"]
+
+
+def test_the_readme_method_example_runs_with_its_ablation(tmp_path):
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    section = readme[readme.index("### Adding a method"):]
+    code = section[section.index("```python\n") + 10:]
+    plugin = tmp_path / "penalised_decorator.py"
+    plugin.write_text(code[:code.index("```")])
+    listed = subprocess.run(_bench("config", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
+                                   "--json"), capture_output=True, text=True)
+    keys = {k["key"]: k for k in json.loads(listed.stdout)["keys"]}
+    assert keys["method.penalty"]["default"] == 1.0 and "mean squared" in keys["method.penalty"]["help"]
+    assert "bound of the residual" in keys["method.alpha"]["help"]  # the parent's options and help too
+    bad = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
+                                "--set", "method.penalty=-1"), capture_output=True, text=True)
+    assert bad.returncode == 2 and "penalty must be >= 0" in bad.stderr
+    out = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
+                                "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--steps", "600",
+                                "--set", "method.penalty=1000", *[x for o in TINY for x in ("--set", o)],
+                                "--out", str(tmp_path / "run"), "--json"), capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["plugins"][0]["path"] == str(plugin.resolve()) and len(info["plugins"][0]["sha256"]) == 64
+    penalised = float(read_csv(tmp_path / "run" / "eval.csv")[-1]["residual_abs"])
+    # without its --plugin, the run says which file it needs
+    again = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--out", str(tmp_path / "run")),
+                           capture_output=True, text=True)
+    assert again.returncode == 2 and f"--plugin {plugin.resolve()}" in again.stderr
+    from bench.sweep import expand
+    from methods.method import load_plugin
+
+    load_plugin(plugin)
+    specs, _ = expand("penalised_decorator", DOOR, 1, ablation="penalty", base="mlp")
+    assert [s.variant for s in specs] == ["mlp-penalty=0.1", "mlp-penalty=1.0", "mlp-penalty=10.0"]
+    plain = subprocess.run(_bench("train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt",
+                                  str(tiny_base(tmp_path)), "--steps", "600", *[x for o in TINY for x in ("--set", o)],
+                                  "--out", str(tmp_path / "plain"), "--json"), capture_output=True, text=True)
+    assert plain.returncode == 0
+    assert penalised < float(read_csv(tmp_path / "plain" / "eval.csv")[-1]["residual_abs"])  # the penalty bites

@@ -1,0 +1,371 @@
+"""One online run (``bench train``): resolve its config, own its run directory, get its base
+policy, run the engine, and keep the directory consistent whatever happens.
+
+The same command always continues the same run: a done run is skipped, a killed one resumes
+from its last checkpoint, a done one asked for more steps is extended from its last checkpoint,
+a damaged one is repaired from its checkpoint (or started over), a different config in the same
+directory is refused, and a directory another live process writes is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import socket
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from bench import rundir
+from methods.config import apply_overrides, to_dict
+from methods.engine import Diverged, Engine, EngineConfig
+from methods.method import MethodContext, get_method, load_plugin
+from methods.sac import SACConfig
+from tasks.errors import BenchError
+from tasks.registry import get_task
+
+PACKAGES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "mani-skill", "sapien",
+            "stable-baselines3", "bench")
+
+# Profiles are overrides on the dataclass defaults, which are the paper's (tab:shared_hp and the
+# official code's defaults). Each quick value says why it differs.
+PROFILES: dict[str, tuple[str, ...]] = {
+    "paper": (),
+    "quick": (
+        "engine.total_steps=100000",  # minutes to hours on a laptop CPU, not days
+        "engine.num_envs=4", "engine.eval_envs=4",  # 2-8 cores
+        "engine.eval_every=10000", "engine.checkpoint_every=10000", "engine.log_every=2000",
+        "sac.batch_size=256",  # an update at 1024 costs ~80 ms on 2 cores
+        # the coefficient's Adam step moves log(coef) by ~lr per update: over a CPU run's ~1e4
+        # updates a start at 1.0 stays near 1.0 and the entropy bonus swamps the {-1, 0} rewards
+        "sac.init_entropy_coef=0.01",
+    ),
+}
+PAPER_STEPS, PAPER_STEPS_CHUNKED = 3_000_000, 4_000_000  # official code notes 1.7 (BeT / DP)
+
+
+@dataclass
+class RunConfig:
+    """Everything that defines a run (``--set`` reaches every section: ``sac.batch_size=256``,
+    ``method.alpha=0.1``, ``engine.eval_every=5000``)."""
+
+    task: str
+    method_name: str
+    base: str | None
+    base_profile: str
+    seed: int
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    method: object = None
+
+
+def base_archs() -> list[str]:
+    from methods.base.models import ARCHITECTURES
+
+    return list(ARCHITECTURES)
+
+
+def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
+            steps: int | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """The run's config: defaults, then the profile, then ``--steps``, then ``--set``; all
+    validated before any work starts."""
+    spec = get_task(task)
+    if profile not in PROFILES:
+        raise BenchError(f"unknown profile {profile!r}. Valid: {', '.join(PROFILES)}")
+    cls = get_method(method)
+    if cls.uses_base:
+        if base not in base_archs():
+            raise BenchError(f"unknown base {base!r}. Valid: {', '.join(base_archs())}")
+    else:
+        base = None
+    if steps is not None and steps < 1:
+        raise BenchError(f"--steps must be >= 1, got {steps}")
+    config = RunConfig(task=spec.id, method_name=method, base=base, base_profile=profile, seed=seed,
+                       method=cls.Config())
+    config = apply_overrides(config, list(PROFILES[profile]) + ([f"engine.total_steps={steps}"] if steps else [])
+                             + list(overrides or []))
+    if config.engine.total_steps is None:
+        total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
+        config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
+    for fixed, want in (("task", spec.id), ("method_name", method), ("base", base), ("seed", seed),
+                        ("base_profile", profile)):
+        if getattr(config, fixed) != want:
+            raise BenchError(f"--set {fixed}: use the command's own option instead")
+    return config
+
+
+def default_run_dir(config: RunConfig, overrides: list[str] | None, root: str | Path = "results/train") -> Path:
+    variant = config.base or "nobase"
+    if overrides:
+        variant += "-" + hashlib.sha1(json.dumps(sorted(overrides)).encode()).hexdigest()[:8]
+    return rundir.run_path(root, config.task, config.method_name, variant, config.seed)
+
+
+# ---- provenance ---------------------------------------------------------------------------------
+
+SNAPSHOT_FILE = "snapshot.json"  # in a code snapshot (SLURM jobs): the git state at submission
+
+
+def git_state(root: Path) -> dict:
+    """Commit, dirty flag and hash of the uncommitted diff of the code at ``root``."""
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"git_commit": git("rev-parse", "HEAD") or None, "git_dirty": bool(status),
+            "git_diff_sha1": hashlib.sha1(git("diff", "HEAD").encode()).hexdigest() if status else None}
+
+
+def provenance(seed: int) -> dict:
+    root = Path(__file__).resolve().parents[1]
+    snapshot = root / SNAPSHOT_FILE
+    code = ({**json.loads(snapshot.read_text()), "code_snapshot": str(root)} if snapshot.exists()
+            else git_state(root))
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    slurm = {k.lower(): os.environ[k] for k in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID")
+             if k in os.environ}
+    return {**code, "packages": versions, "python": platform.python_version(), "host": socket.gethostname(),
+            "platform": platform.platform(), "cpu": cpu_model(), "torch_threads": torch.get_num_threads(),
+            "seed": seed, **slurm}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+# ---- the run ------------------------------------------------------------------------------------
+
+def _same_config(stored: dict, current: dict, path: str = "") -> str | None:
+    """The first key where two resolved configs differ (None if they agree). A key the stored
+    config lacks is fine when the current value is its default: fields added to bench later
+    must not orphan old runs. ``engine.total_steps`` may grow (an extension)."""
+    for key, value in current.items():
+        full = f"{path}{key}"
+        if key not in stored:
+            if value != _default_of(full):
+                return full
+        elif isinstance(value, dict) and isinstance(stored[key], dict):
+            differs = _same_config(stored[key], value, full + ".")
+            if differs:
+                return differs
+        elif stored[key] != value and full != "engine.total_steps":
+            return full
+    return None
+
+
+_NO_DEFAULT = object()
+
+
+def _default_of(key: str):
+    section, _, name = key.partition(".")
+    defaults = {"engine": EngineConfig(), "sac": SACConfig()}.get(section)
+    if defaults is None or not hasattr(defaults, name):
+        return _NO_DEFAULT
+    return json.loads(json.dumps(getattr(defaults, name)))
+
+
+def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
+                 steps: int | None = None, overrides: list[str] | None = None, out: str | Path | None = None,
+                 base_checkpoint: str | Path | None = None, demos: str | None = None,
+                 plugins: list[str] | None = None, force: bool = False, progress: bool = True) -> dict:
+    """Run (or resume, extend, repair, or skip if done) one online run; returns its summary."""
+    plugin_records = [load_plugin(p) for p in plugins or []]
+    try:
+        config = resolve(task, method, base, seed, profile, steps, overrides)
+    except BenchError as error:
+        raise _plugin_hint(error, out) from None
+    run_dir = Path(out) if out else default_run_dir(config, overrides)
+    config_dict = {"config": to_dict(config), "base_checkpoint": str(base_checkpoint) if base_checkpoint else None,
+                   "demos": demos}
+    with rundir.RunLock(run_dir):
+        if force:
+            _clear(run_dir)
+        state = rundir.inspect(run_dir)
+        info, notes = _prepare(run_dir, state, config_dict["config"])
+        if info.get("skip"):
+            return {**state.info.get("summary", {}), "run_dir": str(run_dir), "status": "done", "skipped": True}
+        spec, cls = get_task(config.task), get_method(config.method_name)
+        make_base, chunk, base_info = None, 1, {}
+        if cls.uses_base:
+            make_base, chunk, base_info = _base_factory(spec, config, base_checkpoint, demos, progress)
+            config_dict["base_checkpoint"] = base_info["checkpoint"]
+        if not (run_dir / rundir.CONFIG).exists() or state.problems:
+            rundir.write_json(run_dir / rundir.CONFIG, config_dict)
+        info.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
+        info.update(task=config.task, method=config.method_name, base=config.base, seed=seed, profile=profile,
+                    status="running", pid=os.getpid(), resumes=info.get("resumes", -1) + 1,
+                    provenance=provenance(seed), base_policy=base_info, plugins=plugin_records,
+                    started=time.strftime("%Y-%m-%dT%H:%M:%S"), error=None)
+        for note in notes:
+            info.setdefault("repairs", []).append(note)
+        rundir.write_json(run_dir / rundir.INFO, info)
+        return _run(config, run_dir, info, make_base, chunk, progress)
+
+
+def _prepare(run_dir: Path, state: rundir.RunState, config: dict) -> tuple[dict, list[dict]]:
+    """run.json to continue from, and what was repaired; ``{"skip": True}`` for a done run."""
+    notes = []
+    if state.config and "config" in state.config:
+        differs = _same_config(state.config["config"], config)
+        if differs:
+            raise BenchError(f"{run_dir} holds a run with a different config ({differs}); "
+                             "use another --out or --force")
+    info = dict(state.info)
+    if state.status == "done":
+        old_total = state.config["config"]["engine"]["total_steps"]
+        new_total = config["engine"]["total_steps"]
+        if new_total <= old_total:
+            return {"skip": True}, notes
+        (run_dir / rundir.DONE).unlink()  # an extension: continue from the last checkpoint
+        info.setdefault("extensions", []).append({"from": old_total, "to": new_total,
+                                                  "at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    elif state.status == "damaged":
+        notes.append({"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "problems": state.problems})
+        (run_dir / rundir.DONE).unlink(missing_ok=True)
+        try:
+            rundir.RunFiles(run_dir).load_checkpoint()  # the metrics are rebuilt from it
+        except rundir.Damaged as damage:
+            notes.append({"problems": [str(damage)], "action": "started over"})
+            _clear(run_dir)
+            info = {}
+        if any(rundir.INFO in p for p in state.problems):
+            info = {}
+    if state.status in ("done", "damaged"):
+        info.pop("summary", None)
+    return info, notes
+
+
+def _clear(run_dir: Path) -> None:
+    """Empty a run directory we hold the lock of (the lock file stays)."""
+    for path in run_dir.iterdir():
+        if path.name == rundir.LOCK:
+            continue
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
+def _run(config: RunConfig, run_dir: Path, info: dict, make_base, chunk: int, progress: bool) -> dict:
+    status, error, summary, engine = "failed", None, {}, None
+    try:
+        engine = build_engine(config, rundir.RunFiles(run_dir), make_base, chunk, progress,
+                              tensorboard_dir=run_dir / "tensorboard" if config.engine.tensorboard else None)
+        info["method_resolved"] = engine.method.resolved()
+        summary = engine.run()
+        status = "done"
+    except Diverged as exc:
+        error = str(exc)
+    except KeyboardInterrupt:
+        status, error = "interrupted", "interrupted"
+        raise
+    except Exception as exc:
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        info.update(status=status, error=error, finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        if summary:
+            info["summary"] = summary
+        rundir.write_json(run_dir / rundir.INFO, info)
+        if engine is not None:
+            engine.close()
+    if status == "done":
+        rundir.atomic_write(run_dir / rundir.DONE, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
+    return {**summary, "run_dir": str(run_dir), "status": status, "error": error}
+
+
+def _plugin_hint(error: BenchError, out) -> BenchError:
+    """An unknown method in a run directory made with ``--plugin``: say which file it needs."""
+    if out is None or "unknown method" not in str(error):
+        return error
+    try:
+        plugins = rundir.read_json(Path(out) / rundir.INFO).get("plugins") or []
+    except (FileNotFoundError, rundir.Damaged):
+        return error
+    if not plugins:
+        return error
+    files = " ".join(f"--plugin {p['path']}" for p in plugins)
+    return BenchError(f"{error} (this run was made with {files})")
+
+
+def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progress: bool = True,
+                 tensorboard_dir: Path | None = None) -> Engine:
+    """The engine for ``config``, with its envs and method built (seeded from the config)."""
+    from tasks.envs import make_vec_env
+
+    spec, cls = get_task(config.task), get_method(config.method_name)
+    torch.manual_seed(config.seed)
+    ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
+                        make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
+                        generator=torch.Generator().manual_seed(config.seed + 2))
+    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1)
+    train_env = make_vec_env(spec, config.engine.num_envs, config.seed) if cls.learns else eval_env
+    try:
+        method = cls(config.method, ctx)
+        return Engine(config.engine, config.sac, method, train_env, eval_env, store, config.seed,
+                      progress=progress, label=f"{config.task} {config.method_name} seed={config.seed}",
+                      tensorboard=_tensorboard(tensorboard_dir))
+    except BaseException:
+        for env in {id(train_env): train_env, id(eval_env): eval_env}.values():
+            env.close()
+        raise
+
+
+def _tensorboard(folder: Path | None):
+    if folder is None:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise BenchError("engine.tensorboard=true needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(str(folder))
+
+
+def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
+    if checkpoint is None:
+        from methods.base.train import obtain_base
+
+        result, _ = obtain_base(spec.id, config.base, config.base_profile, seed=0, demos_path=demos,
+                                progress=progress)
+        checkpoint, info = result.checkpoint, {"offline_success": result.final_success,
+                                               "offline_episodes": result.final_episodes}
+    else:
+        info = {}
+    make_base, chunk, loaded = load_base(spec, config.base, checkpoint)
+    return make_base, chunk, {**loaded, **info}
+
+
+def load_base(spec, arch: str, checkpoint):
+    """(make_base(num_envs, seed), chunk, info) for a base checkpoint of ``spec``."""
+    from methods.base.frozen import FrozenPolicy, load_model
+
+    model, stats, payload = load_model(checkpoint, spec.id)
+    if payload["arch"] != arch:
+        raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {arch}")
+    if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
+        raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
+                         f"the task {(spec.obs_dim, spec.act_dim)}")
+
+    def make_base(num_envs: int, seed: int) -> FrozenPolicy:
+        return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=spec.id)
+
+    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"]}
