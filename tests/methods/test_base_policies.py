@@ -111,22 +111,31 @@ def test_checkpoint_mismatches_fail_in_one_line(tmp_path):
 
 @pytest.mark.parametrize("arch", ["bet", "rnn", "cnn", "mlp"])
 def test_history_resets_per_env(arch):
-    """Two envs that reset at different times act exactly like two separate policies."""
+    """Two envs that reset at different times act exactly like two single-env policies created
+    fresh at each env's last reset (so a reset that forgot nothing would be caught), and a reset
+    changes the actions exactly while the history window reaches back past it."""
     both, _ = _policy(arch, 2)
+    never_reset, _ = _policy(arch, 2)
     singles = [_policy(arch, 1)[0] for _ in range(2)]
     torch.manual_seed(1)
     seq = torch.randn(12, 2, OBS)
     resets = {4: [False, True], 7: [True, False], 9: [False, True]}
+    changed = torch.zeros(12, 2, dtype=torch.bool)
     for t in range(12):
         if t in resets:
             mask = torch.tensor(resets[t])
             both.reset(mask)
             for i in range(2):
                 if mask[i]:
-                    singles[i].reset()
+                    singles[i] = _policy(arch, 1)[0]
         joint = both.act(seq[t])
         for i in range(2):
             assert torch.allclose(joint[i], singles[i].act(seq[t, i:i + 1])[0], atol=1e-5), (t, i)
+        changed[t] = ~torch.isclose(joint, never_reset.act(seq[t]), atol=1e-4).all(-1)
+    expected = torch.zeros(12, 2, dtype=torch.bool)
+    if arch != "mlp":  # no history, no effect; else for the 3 steps the 4-frame window spans the reset
+        expected[7:10, 0] = expected[4:7, 1] = expected[9:12, 1] = True
+    assert torch.equal(changed, expected), changed.int().T
 
 
 def test_diffusion_chunks_are_queued_and_reset_per_env():
@@ -156,8 +165,13 @@ def test_peek_leaves_the_rollout_untouched(arch):
         got.append(peeking.act(seq[t]))
         nxt = seq[min(t + 1, 7)]
         peeked = peeking.peek(nxt, continuing=torch.tensor([True, t % 3 != 0]))
-        if arch == "bet" and t < 7:
-            assert torch.allclose(peeked[0], expected[t + 1, 0], atol=1e-5), "peek = the next act"
+        if t == 7:
+            continue
+        if arch == "bet" or t % 4 != 3:  # a diffusion chunk's queued actions are known in advance
+            assert torch.allclose(peeked[0], expected[t + 1, 0], atol=1e-5), ("peek = the next act", t)
+        if arch == "bet" and t % 3 == 0:  # env 1's episode ends: as a fresh policy's first action
+            fresh, _ = _policy(arch, 1)
+            assert torch.allclose(peeked[1], fresh.act(nxt[1:2])[0], atol=1e-5), t
     assert torch.equal(torch.stack(got), expected)
 
 

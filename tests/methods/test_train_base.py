@@ -1,11 +1,13 @@
 """`bench train-base` end to end on a real Adroit env with a tiny budget."""
 
 import json
+from pathlib import Path
 
 import pytest
 
 from bench.cli import main
 from methods.base.frozen import load_frozen_policy
+from methods.base.train import checkpoint_near
 from tests.conftest import write_flat_npz
 
 TINY = ["--set", "optim.steps=20", "--set", "eval.every=10", "--set", "eval.episodes=2",
@@ -31,7 +33,11 @@ def test_train_base_writes_a_selected_checkpoint_and_is_cached(capsys, door_file
     run = json.loads(open(first["run_dir"] + "/result.json").read())
     assert [e["step"] for e in run["evals"]] == [10, 20]
     assert all(e["episodes"] == 2 for e in run["evals"])
-    assert run["best_eval_success"] == max(e["success_once"] for e in run["evals"])
+    best = max(e["success_once"] for e in run["evals"])
+    best_step = min(e["step"] for e in run["evals"] if e["success_once"] == best)  # first maximum
+    assert (run["best_eval_success"], first["best_step"]) == (best, best_step)
+    assert Path(first["checkpoint"]).read_bytes() == (
+        Path(first["run_dir"]) / "checkpoints" / f"step{best_step}.pt").read_bytes()
     policy = load_frozen_policy(first["checkpoint"], num_envs=2, task_id="adroit/Door", expect_dims=(39, 28))
     assert policy.chunk_len == 1
     again = train(capsys, door_file)
@@ -39,7 +45,21 @@ def test_train_base_writes_a_selected_checkpoint_and_is_cached(capsys, door_file
     other_seed = train(capsys, door_file, "--seed", "1")
     assert other_seed["run_dir"] != first["run_dir"]
     weak = train(capsys, door_file, "--target-success", "0.0")
-    assert weak["checkpoint"].endswith(("step10.pt", "step20.pt"))
+    lowest = min(run["evals"], key=lambda e: (e["success_once"], e["step"]))
+    assert weak["cached"] and (weak["checkpoint_step"], weak["checkpoint_eval_success"]) == (
+        lowest["step"], lowest["success_once"])
+    assert weak["checkpoint"] == str(Path(first["run_dir"]) / "checkpoints" / lowest["checkpoint"])
+    assert load_frozen_policy(weak["checkpoint"], num_envs=1, task_id="adroit/Door").chunk_len == 1
+
+
+def test_checkpoint_near_takes_the_closest_success_and_the_earliest_on_a_tie(tmp_path):
+    evals = [{"step": s, "success_once": v, "checkpoint": f"step{s}.pt"}
+             for s, v in [(10, 0.25), (20, 0.75), (30, 0.5), (40, 0.75), (50, 1.0)]]
+    (tmp_path / "result.json").write_text(json.dumps({"evals": evals}))
+    chosen = {t: checkpoint_near(tmp_path, t) for t in (0.0, 0.3, 0.5, 0.625, 0.8, 1.0)}
+    assert {t: c[1]["step"] for t, c in chosen.items()} == {0.0: 10, 0.3: 10, 0.5: 30, 0.625: 20, 0.8: 20,
+                                                            1.0: 50}
+    assert chosen[0.8][0] == tmp_path / "checkpoints" / "step20.pt"
 
 
 def test_bad_overrides_fail_before_any_work(capsys, door_file):
@@ -53,6 +73,7 @@ def test_bad_overrides_fail_before_any_work(capsys, door_file):
     assert "does not match adroit/Pen" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_training_is_deterministic_for_a_seed(capsys, door_file):
     import torch
 
@@ -62,5 +83,6 @@ def test_training_is_deterministic_for_a_seed(capsys, door_file):
                   "--force")
     assert again["checkpoint"] == first["checkpoint"] and not again["cached"]
     state_again = torch.load(again["checkpoint"], weights_only=True)["state_dict"]
+    assert len(state) > 10 and state.keys() == state_again.keys()
     assert all(torch.equal(state[k], state_again[k]) for k in state)
     assert again["best_eval_success"] == first["best_eval_success"]
