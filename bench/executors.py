@@ -116,7 +116,9 @@ class LocalPool:
                 for proc in [p for p in running if p.poll() is not None]:
                     spec, began = running.pop(proc)
                     status, error = _status(spec, out)
-                    if proc.returncode != 0 and status in ("done", "running", "pending", "killed"):
+                    if proc.returncode == 2 and rundir.is_held(spec.run_dir(out)):  # another sweep won the race
+                        status, error = "skipped", "running in another process"
+                    elif proc.returncode != 0 and status in ("done", "running", "pending", "killed"):
                         status, error = "failed", _last_line(spec.run_dir(out) / rundir.LOG) or error
                     outcomes.append(Outcome(spec, status, error, time.perf_counter() - began))
                     self._report(outcomes, running, total, start, final=False, finished=outcomes[-1])
@@ -129,7 +131,7 @@ class LocalPool:
 
     def _report(self, outcomes, running, total, start, final, finished: Outcome | None = None) -> None:
         done = sum(o.status == "done" for o in outcomes)
-        failed = sum(o.status != "done" for o in outcomes)
+        failed = sum(o.status not in ("done", "skipped") for o in outcomes)
         timed = [o.seconds for o in outcomes if o.seconds > 0]
         remaining = total - len(outcomes) - len(running)
         eta = ""

@@ -95,6 +95,9 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     if config.engine.total_steps is None:
         total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
+    if config.sac.buffer_size is not None and config.sac.buffer_size < config.engine.num_envs:
+        raise BenchError(f"sac.buffer_size={config.sac.buffer_size} is below engine.num_envs="
+                         f"{config.engine.num_envs}: one decision stores a row per env")
     for fixed, want in (("task", spec.id), ("method_name", method), ("base", base), ("seed", seed),
                         ("base_profile", profile)):
         if getattr(config, fixed) != want:
@@ -211,8 +214,7 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         if cls.uses_base:
             make_base, chunk, base_info = _base_factory(spec, config, base_checkpoint, demos, progress)
             config_dict["base_checkpoint"] = base_info["checkpoint"]
-        if not (run_dir / rundir.CONFIG).exists() or state.problems:
-            rundir.write_json(run_dir / rundir.CONFIG, config_dict)
+        rundir.write_json(run_dir / rundir.CONFIG, config_dict)  # the same config, up to an extension's budget
         info.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
         info.update(task=config.task, method=config.method_name, base=config.base, seed=seed, profile=profile,
                     status="running", pid=os.getpid(), resumes=info.get("resumes", -1) + 1,

@@ -45,8 +45,20 @@ class ReplayBuffer:
                 "data": {name: t[:self.size].cpu() for name, t in self.data.items()}}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore stored rows. Into a buffer of the same capacity the layout is kept (the same
+        samples follow); into another capacity (an extended run) the rows go in order, oldest
+        first, keeping the newest that fit."""
         if state["fields"] != self.fields:
             raise ValueError(f"stored buffer has fields {state['fields']}, this run {self.fields}")
-        self.pos, self.size = state["pos"], state["size"]
-        for name, t in state["data"].items():
-            self.data[name][:self.size] = t.to(self.device)
+        size, pos, data = state["size"], state["pos"], state["data"]
+        full = pos != size  # only a full buffer (capacity == size) has pos != size
+        if not full and size <= self.capacity or full and size == self.capacity:
+            self.pos, self.size = pos, size
+            for name, t in data.items():
+                self.data[name][:size] = t.to(self.device)
+            return
+        order = torch.cat([torch.arange(pos, size), torch.arange(0, pos)]) if full else torch.arange(size)
+        keep = order[-self.capacity:]
+        self.pos, self.size = len(keep) % self.capacity, len(keep)
+        for name, t in data.items():
+            self.data[name][:len(keep)] = t[keep].to(self.device)

@@ -73,6 +73,10 @@ class SACConfig:
         for name in ("batch_size", "training_freq", "num_critics"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must list positive widths, got {self.hidden}")
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError(f"log_std_min must be < log_std_max, got {self.log_std_min} >= {self.log_std_max}")
         if self.utd <= 0 or self.init_entropy_coef <= 0 or self.learning_starts < 0:
             raise ValueError("utd and init_entropy_coef must be > 0 and learning_starts >= 0")
 

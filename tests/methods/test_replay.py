@@ -109,3 +109,18 @@ def test_loading_a_buffer_with_other_field_widths_fails():
 def test_capacity_must_be_positive():
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffer(0, FIELDS)
+
+
+def test_loading_into_another_capacity_keeps_the_newest_rows_in_order():
+    old = ReplayBuffer(5, {"obs": 1, "reward": 0})
+    for ids in ([1.0, 2, 3, 4], [5.0, 6, 7]):  # wrapped: holds 3..7 with 6, 7 at the front
+        old.add({"obs": torch.tensor(ids)[:, None], "reward": torch.tensor(ids)})
+    bigger = ReplayBuffer(8, {"obs": 1, "reward": 0})
+    bigger.load_state_dict(old.state_dict())
+    bigger.add({"obs": torch.tensor([[8.0]]), "reward": torch.tensor([8.0])})
+    assert len(bigger) == 6 and bigger.data["reward"][:6].tolist() == [3, 4, 5, 6, 7, 8]
+    smaller = ReplayBuffer(3, {"obs": 1, "reward": 0})
+    smaller.load_state_dict(old.state_dict())
+    assert len(smaller) == 3 and sorted(smaller.data["reward"].tolist()) == [5, 6, 7]
+    smaller.add({"obs": torch.tensor([[8.0]]), "reward": torch.tensor([8.0])})
+    assert sorted(smaller.data["reward"].tolist()) == [6, 7, 8]  # the oldest (5) went first
