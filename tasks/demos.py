@@ -65,7 +65,7 @@ def _cached_superset(path: Path, num: int) -> Path | None:
 def obtain(task: str | TaskSpec, num: int | None = None, from_path: str | os.PathLike | None = None,
            minari_id: str | None = None, out: str | os.PathLike | None = None,
            workers: int | None = None, seed: int = 0, progress: bool = True,
-           force: bool = False) -> DemoResult:
+           force: bool = False, file_hint: str = "--from PATH") -> DemoResult:
     """Get demonstrations for a task from the first source given: file, Minari, the task default.
 
     Args:
@@ -78,6 +78,9 @@ def obtain(task: str | TaskSpec, num: int | None = None, from_path: str | os.Pat
         seed: first seed tried by the generator.
         progress: show a progress bar when attached to a terminal.
         force: regenerate even if cached.
+        file_hint: how the command in use takes a demonstration file, named in error messages
+            (``bench demos``: "--from PATH", ``bench train``/``train-base``: "--demos PATH",
+            ``bench run``: "--demos TASK=PATH").
     """
     spec = get_task(task) if isinstance(task, str) else task
     if from_path is not None:
@@ -87,17 +90,22 @@ def obtain(task: str | TaskSpec, num: int | None = None, from_path: str | os.Pat
         from tasks import minari_demos
 
         dataset_id = minari_id or spec.minari_id
-        dataset, path = minari_demos.load(dataset_id)
+        dataset, path = minari_demos.load(dataset_id, file_hint=file_hint)
         return DemoResult(dataset.validate_for(spec, f"Minari dataset {dataset_id!r}"), path, cached=True)
+    if spec.unavailable_reason:  # no env at all here, so a file would not help either
+        raise BenchError(f"task {spec.id} is unavailable: {spec.unavailable_reason}")
     if spec.demo_source != "motion_planning":
-        raise BenchError(f"{spec.id} has no demonstration generator here; pass a file with --from PATH")
+        why = f" (ManiSkill3 ships no motion-planning solution for {spec.env_id})" \
+            if spec.suite == "maniskill" else ""
+        raise BenchError(f"{spec.id} has no demonstration generator here{why}; "
+                         f"pass a demonstration file with {file_hint}")
     if num is None or num < 1:
         raise BenchError(f"--num must be a positive number of demos, got {num}")
-    return _generate_cached(spec, num, seed, Path(out) if out else None, workers, progress, force)
+    return _generate_cached(spec, num, seed, Path(out) if out else None, workers, progress, force, file_hint)
 
 
 def _generate_cached(spec: TaskSpec, num: int, seed: int, out: Path | None, workers: int | None,
-                     progress: bool, force: bool) -> DemoResult:
+                     progress: bool, force: bool, file_hint: str) -> DemoResult:
     from tasks import maniskill_demos
 
     path = generated_demo_path(spec, num, seed, out)
@@ -115,7 +123,8 @@ def _generate_cached(spec: TaskSpec, num: int, seed: int, out: Path | None, work
                 hit = dataset.save(path)
             return DemoResult(dataset, hit, cached=True, report=_report_of(dataset.meta))
     spec.require_available()
-    dataset, report = maniskill_demos.generate(spec, num, seed=seed, workers=workers, progress=progress)
+    dataset, report = maniskill_demos.generate(spec, num, seed=seed, workers=workers, progress=progress,
+                                               file_hint=file_hint)
     dataset.validate_for(spec, "generated demos")
     dataset.save(path)
     return DemoResult(dataset, path, cached=False, report=report)

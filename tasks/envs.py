@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from tasks.errors import BenchError
-from tasks.registry import TaskSpec, get_task, suite_module
+from tasks.registry import TaskSpec, get_task, gym_id, suite_module
 
 
 @dataclass(frozen=True)
@@ -77,24 +77,46 @@ def episode_seed(seed: int, env_index: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0] >> 1)
 
 
-class SparseSuccessEnv(gym.Wrapper):
-    """One env with the project's episode contract (see the module docstring)."""
+class TaskEnv(gym.Env):
+    """One env of a task with the project's episode contract: a plain gymnasium env.
 
-    def __init__(self, env: gym.Env, horizon: int, terminate_on_success: bool = True):
-        super().__init__(env)
-        self.horizon = horizon
+    It owns its simulator env instead of wrapping it, so that it is itself ``env.unwrapped``
+    and gymnasium's checker judges it: ManiSkill's own env (batched torch tensors, its own
+    RNGs, ``_np_random`` never set) fails ``check_env``'s seeding checks, this one passes.
+    Registered with gymnasium as ``bench/<Name>-v0`` (``tasks.registry.gym_id``).
+
+    Args:
+        task: a registry id (or spec).
+        terminate_on_success: end episodes at first success (the paper's setting).
+        model_split: object variants, for tasks that have them ("target", "source", "all").
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str | TaskSpec, terminate_on_success: bool = True,
+                 model_split: str = "target"):
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.horizon = self.task.horizon
         self.terminate_on_success = terminate_on_success
+        self.sim = suite_module(self.task.suite).make_env(self.task, model_split=model_split)
+        # Observations are float32 whatever the simulator's dtype (Adroit's is float64).
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), np.float32)
+        self.action_space = self.sim.action_space
         self._t = 0
         self._success_once = False
         self._return = 0.0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
+        super().reset(seed=seed)
+        if seed is None:
+            # Unseeded resets follow our RNG, so they repeat after reset(seed) on every simulator.
+            seed = int(self.np_random.integers(2**31))
+        obs, info = self.sim.reset(seed=seed, options=options)
         self._t, self._success_once, self._return = 0, False, 0.0
-        return np.asarray(obs, dtype=np.float32), info
+        return np.array(obs, dtype=np.float32), dict(info)
 
     def step(self, action):
-        obs, _, _, _, info = self.env.step(action)
+        obs, _, _, _, info = self.sim.step(action)
         success = bool(info["success"])
         self._t += 1
         self._success_once |= success
@@ -106,7 +128,16 @@ class SparseSuccessEnv(gym.Wrapper):
         if terminated or truncated:
             info["episode"] = dict(success_once=self._success_once, success_at_end=success,
                                    episode_return=self._return, length=self._t, truncated=truncated)
-        return np.asarray(obs, dtype=np.float32), reward, terminated, truncated, info
+        # A copy: the simulator may hand out the same buffer at every step.
+        return np.array(obs, dtype=np.float32), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        if self.sim is not None:  # closing twice is allowed
+            self.sim.close()
+            self.sim = None
+
+
+SparseSuccessEnv = TaskEnv  # its former name
 
 
 class VecTaskEnv:
@@ -114,13 +145,13 @@ class VecTaskEnv:
 
     Args:
         spec: the task.
-        envs: single envs already wrapped in ``SparseSuccessEnv``.
+        envs: single envs from ``make_env`` (``TaskEnv``s).
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
         make: builds one more such env (``renew`` rebuilds the simulators with it).
     """
 
-    def __init__(self, spec: TaskSpec, envs: list[SparseSuccessEnv], seed: int,
-                 make: Callable[[], SparseSuccessEnv] | None = None):
+    def __init__(self, spec: TaskSpec, envs: list[gym.Env], seed: int,
+                 make: Callable[[], gym.Env] | None = None):
         self.spec = spec
         self.envs = envs
         self._make = make
@@ -228,11 +259,13 @@ class VecTaskEnv:
 
 
 def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
-             model_split: str = "target") -> SparseSuccessEnv:
-    """One env of ``task`` with the project's episode contract."""
+             model_split: str = "target") -> gym.Env:
+    """One env of ``task`` with the project's episode contract, exactly as
+    ``gym.make(gym_id(task), ...)`` gives it (a ``TaskEnv`` inside gymnasium's standard wrappers)."""
     spec = get_task(task) if isinstance(task, str) else task
-    raw = suite_module(spec.suite).make_env(spec, model_split=model_split)
-    return SparseSuccessEnv(raw, spec.horizon, terminate_on_success)
+    if get_task(spec.id) is not spec:  # a spec the registry does not hold: no gymnasium id
+        return TaskEnv(spec, terminate_on_success, model_split)
+    return gym.make(gym_id(spec), terminate_on_success=terminate_on_success, model_split=model_split)
 
 
 def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,
@@ -250,7 +283,7 @@ def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_su
     if num_envs < 1:
         raise BenchError(f"num_envs must be >= 1, got {num_envs}")
     spec = get_task(task) if isinstance(task, str) else task
-    def make() -> SparseSuccessEnv:
+    def make() -> gym.Env:
         return make_env(spec, terminate_on_success, model_split)
 
     return VecTaskEnv(spec, [make() for _ in range(num_envs)], seed, make)

@@ -1,7 +1,8 @@
-"""The project's user-facing error type.
+"""The project's user-facing error types.
 
-It lives in the lowest layer (``tasks``) so that every layer can raise it; the CLI prints its
-message on one line, without a traceback, and exits with status 2.
+They live in the lowest layer (``tasks``) so that every layer can raise them; the CLI prints
+the message on one line, without a traceback, and exits with status 2 for a ``BenchError`` and
+1 for an ``EnvironmentProblem``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,11 @@ from collections.abc import Iterable
 
 class BenchError(Exception):
     """A mistake the user can fix: bad input, missing data or a missing system dependency."""
+
+
+class EnvironmentProblem(BenchError):
+    """The machine lacks something (a driver, the network, disk space); the message says what
+    is missing and how to fix it. A ``BenchError``, so code catching those catches it too."""
 
 
 def unknown_choice(kind: str, got: str, valid: Iterable[str]) -> BenchError:

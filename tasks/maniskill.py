@@ -10,7 +10,7 @@ import numpy as np
 
 from tasks.errors import BenchError
 from tasks.registry import TaskSpec
-from tasks.vulkan import ensure_vulkan, explain_vulkan_failure, has_nvidia_gpu
+from tasks.vulkan import check_render_device, ensure_vulkan, explain_vulkan_failure, has_nvidia_gpu
 
 SPLIT_ENV_IDS = {"TurnFaucet-v1": "BenchTurnFaucet-v1"}
 
@@ -21,7 +21,6 @@ def import_maniskill():
     ensure_vulkan()
     import mani_skill.envs  # noqa: F401  (registers the envs)
 
-
     _register_split_envs()
     return importlib.import_module("mani_skill")
 
@@ -29,6 +28,16 @@ def import_maniskill():
 def render_backend() -> str:
     """SAPIEN's render device: the GPU where there is one, else the CPU (lavapipe), said explicitly."""
     return "gpu" if has_nvidia_gpu() else "sapien_cpu"
+
+
+@functools.lru_cache(maxsize=1)
+def require_render_device() -> None:
+    """Try the Vulkan driver once per process (a quarter second), so that a missing or broken
+    one fails in one line here rather than inside every env or demo worker."""
+    import_maniskill()
+    from mani_skill.envs.utils.system.backend import parse_sim_and_render_backend
+
+    check_render_device(parse_sim_and_render_backend("physx_cpu", render_backend()).render_device)
 
 
 def missing_assets(env_id: str) -> list[str]:
@@ -69,7 +78,7 @@ def make_env(spec: TaskSpec, model_split: str = "target") -> gym.Env:
     Terminations of the simulator are ignored: the caller decides when an episode ends.
     """
     spec.require_available()  # before gym.make, which would prompt on stdin for assets
-    import_maniskill()
+    require_render_device()
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
     kwargs = dict(spec.env_kwargs)

@@ -8,6 +8,11 @@ observations, actions and success. Only episodes that succeed after conversion a
 
 Seeds are tried in increasing order and the first ``num`` successful ones are kept, so the
 result depends only on the request, not on how many workers ran it.
+
+A failure that every seed would meet stops the whole pool with one line: the Vulkan driver is
+tried in the parent before any worker starts, a worker that cannot build its envs reports why
+instead of dying (``multiprocessing.Pool`` would respawn it forever), and a worker that dies
+anyway (a crash, the OOM killer) breaks the pool instead of hanging it.
 """
 
 from __future__ import annotations
@@ -15,15 +20,18 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import gymnasium as gym
 import numpy as np
 
 from tasks.dataset import DemoDataset, Episode
-from tasks.errors import BenchError
+from tasks.errors import BenchError, EnvironmentProblem
 from tasks.registry import TaskSpec
 
 # Generous limit for the generation envs: the planner and the converter take more steps than
@@ -82,12 +90,28 @@ def _flat(x) -> np.ndarray:
 
 
 def _init_worker(env_id: str, control_mode: str) -> None:
+    """Build the worker's envs; a failure is kept and raised by every task, never by this
+    initializer (whose exceptions kill the worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    try:
+        _build_worker(env_id, control_mode)
+    except BenchError as error:  # already one line (a Vulkan driver that fails here, ...)
+        _WORKER["error"] = error
+    except Exception as error:
+        from tasks.vulkan import explain_vulkan_failure
+
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        _WORKER["error"] = explain_vulkan_failure(error) or BenchError(
+            f"a demo worker could not build {env_id}: {type(error).__name__}: {first_line}")
+
+
+def _build_worker(env_id: str, control_mode: str) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; the workers are the parallelism
-    from tasks.maniskill import import_maniskill, render_backend
+    from tasks.maniskill import render_backend, require_render_device
 
-    import_maniskill()
+    require_render_device()
     common = dict(sim_backend="physx_cpu", render_mode=None, render_backend=render_backend(),
                   max_episode_steps=GENERATION_STEP_LIMIT)
     _WORKER["env_id"], _WORKER["control_mode"] = env_id, control_mode
@@ -98,6 +122,8 @@ def _init_worker(env_id: str, control_mode: str) -> None:
 
 def _solve_seed(seed: int) -> tuple[int, Episode | None, str]:
     """Plan and convert one seed. Returns (seed, episode or None, failure reason)."""
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
 
     planner_env, state_env = _WORKER["planner_env"], _WORKER["state_env"]
@@ -126,28 +152,31 @@ def _solve_seed(seed: int) -> tuple[int, Episode | None, str]:
 
 
 def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None,
-             progress: bool = True) -> tuple[DemoDataset, dict]:
+             progress: bool = True, file_hint: str = "--from PATH") -> tuple[DemoDataset, dict]:
     """Generate ``num`` successful demos for ``spec``; seeds start at ``seed``.
 
     Returns the dataset and a report: attempts, failures (with reasons counted), wall time.
+    ``file_hint`` is how the command in use takes a demonstration file instead.
     """
     if not has_solution(spec.env_id):
         raise BenchError(f"ManiSkill has no motion-planning solution for {spec.env_id}; "
-                         f"pass a demonstration file with --from PATH")
+                         f"pass a demonstration file with {file_hint}")
+    from tasks.maniskill import require_render_device
+
+    require_render_device()  # in the parent: a driver problem is one line, not one per worker
     workers = max(1, min(workers or os.cpu_count() or 1, num))
     start = time.time()
     kept: dict[int, Episode] = {}
     failures: dict[int, str] = {}
     next_seed = seed
-    bar = _progress_bar(num, spec.id, progress)
-    ctx = mp.get_context("spawn")  # SAPIEN and the planner are not fork-safe
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec.env_id, spec.control_mode)) as pool:
+    with _progress_bar(num, spec.id, progress) as bar, \
+            _worker_pool(workers, spec.env_id, spec.control_mode) as pool:
         while len(kept) < num:
             # Ask for what is still missing plus a margin for failures, in seed order.
             need = num - len(kept)
             batch = list(range(next_seed, next_seed + max(need + need // 4, workers)))
             next_seed = batch[-1] + 1
-            for s, episode, reason in pool.imap(_solve_seed, batch):
+            for s, episode, reason in pool.map(_solve_seed, batch):
                 if len(kept) >= num:
                     break
                 if episode is None:
@@ -160,7 +189,6 @@ def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None
                         print(f"demos {spec.id}: {len(kept)}/{num} kept, {len(failures)} failed, "
                               f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
                 bar.set_postfix(failed=len(failures))
-    bar.close()
     episodes = [kept[s] for s in sorted(kept)]
     attempts = len(episodes) + len(failures)
     reasons: dict[str, int] = {}
@@ -172,6 +200,27 @@ def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None
     meta = {"task": spec.id, "env_id": spec.env_id, "control_mode": spec.control_mode,
             "source": "maniskill_motion_planning", "first_seed": seed, **report}
     return DemoDataset(episodes, meta), report
+
+
+@contextlib.contextmanager
+def _worker_pool(workers: int, env_id: str, control_mode: str) -> Iterator[ProcessPoolExecutor]:
+    """Worker processes (spawned: SAPIEN and the planner are not fork-safe), stopped at once on
+    the way out, whether the demos are complete, a worker failed or the user interrupted."""
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                               initargs=(env_id, control_mode))
+    try:
+        yield pool
+    except BrokenProcessPool:
+        raise EnvironmentProblem(
+            f"a demo worker process for {env_id} died (it crashed or was killed, e.g. for lack of "
+            "memory; then fewer --workers help)") from None
+    finally:
+        processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle before 3.14
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join()
 
 
 def _progress_bar(total: int, label: str, enabled: bool):

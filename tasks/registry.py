@@ -102,18 +102,36 @@ class TaskSpec:
 
 _TASKS: dict[str, TaskSpec] = {}
 _SUITES = {"maniskill": "tasks.maniskill", "adroit": "tasks.adroit"}
+GYM_NAMESPACE = "bench"
+
+
+def gym_id(task: str | TaskSpec) -> str:
+    """The task's gymnasium id: ``bench/<Name>-v0`` (``gym.make("bench/Door-v0")``)."""
+    name = task.name if isinstance(task, TaskSpec) else task.split("/", 1)[-1]
+    return f"{GYM_NAMESPACE}/{name}-v0"
 
 
 def register_task(spec: TaskSpec) -> TaskSpec:
-    """Add a task to the registry; ids are unique."""
+    """Add a task to the registry (ids are unique) and to gymnasium's, as ``gym_id(spec)``."""
     if spec.id in _TASKS:
         raise ValueError(f"task {spec.id!r} is already registered")
     if spec.suite not in _SUITES:
         raise ValueError(f"task {spec.id!r}: unknown suite {spec.suite!r}; known: {sorted(_SUITES)}")
     if not spec.id.startswith(spec.suite + "/"):
         raise ValueError(f"task id {spec.id!r} must start with its suite, '{spec.suite}/'")
+    clash = [t.id for t in _TASKS.values() if t.name == spec.name]
+    if clash:  # gymnasium ids carry the name only
+        raise ValueError(f"task {spec.id!r}: the name {spec.name!r} is taken by {clash[0]!r}")
     _TASKS[spec.id] = spec
+    _register_gym(spec)
     return spec
+
+
+def _register_gym(spec: TaskSpec) -> None:
+    import gymnasium as gym
+
+    if gym_id(spec) not in gym.registry:  # a module reload registers again
+        gym.register(gym_id(spec), entry_point="tasks.envs:TaskEnv", kwargs={"task": spec.id})
 
 
 def register_suite(name: str, module: str) -> None:

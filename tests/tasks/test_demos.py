@@ -58,7 +58,22 @@ def test_second_request_is_instant_and_subsets_reuse_the_cache(stackcube_demos):
 
 
 def test_tasks_without_a_generator_fail_cleanly():
-    with pytest.raises(BenchError):
-        obtain("maniskill/PushChair", num=1)
     with pytest.raises(BenchError, match="positive"):
         obtain("maniskill/StackCube", num=0)
+
+
+@pytest.mark.parametrize("file_hint", ["--from PATH", "--demos PATH", "--demos TASK=PATH"])
+def test_no_generator_message_names_the_flag_of_the_command_in_use(file_hint):
+    with pytest.raises(BenchError) as info:
+        obtain("maniskill/TurnFaucet", num=1, file_hint=file_hint)
+    message = str(info.value)
+    assert message.endswith(f"pass a demonstration file with {file_hint}"), message
+    assert "no motion-planning solution for TurnFaucet-v1" in message
+
+
+def test_pushchair_says_it_is_not_in_maniskill3_and_offers_no_file_flag():
+    with pytest.raises(BenchError) as info:
+        obtain("maniskill/PushChair", num=1, file_hint="--demos PATH")
+    message = str(info.value)
+    assert "unavailable" in message and "ManiSkill3 does not include" in message, message
+    assert "--demos" not in message and "--from" not in message, "a file cannot make the env exist"

@@ -73,3 +73,41 @@ def test_missing_remote_dataset_fails_with_a_clear_message(minari_home):
         assert "--from PATH" in message and "\n" not in message
     else:  # a machine with network access really downloads it
         assert result.dataset.num_episodes == 25
+
+
+def test_offline_download_fails_fast_in_one_line(tmp_path):
+    """A host that cannot resolve (RFC 6761 ``.invalid``) is a real network failure, whatever
+    the machine: the download client would retry it for ~25 s, printing a line each time."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
+    env.update(HF_ENDPOINT="https://hub.invalid", MINARI_DATASETS_PATH=str(tmp_path / "minari"),
+               BENCH_DATA=str(tmp_path / "data"))
+    start = time.time()
+    out = subprocess.run([str(Path(sys.executable).with_name("bench")), "demos", "adroit/Door"],
+                         capture_output=True, text=True, timeout=120, env=env)
+    seconds = time.time() - start
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode in (1, 2) and len(lines) == 1, out.stderr  # 1 once the CLI maps EnvironmentProblem
+    assert "could not download Minari dataset 'D4RL/door/human-v2' (no network: cannot reach hub.invalid:443" \
+        in lines[0]
+    assert "--from PATH" in lines[0] and "minari download D4RL/door/human-v2" in lines[0]
+    assert seconds < 15, f"{seconds:.1f} s"
+
+
+def test_the_network_probe_goes_through_a_configured_proxy(monkeypatch):
+    from tasks.minari_demos import _remote_host
+
+    for name in ("https_proxy", "HTTPS_PROXY", "no_proxy", "NO_PROXY", "all_proxy", "ALL_PROXY"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MINARI_REMOTE", "gcp://minari-datasets")
+    assert _remote_host("D4RL/door/human-v2") == ("storage.googleapis.com", 443)
+    monkeypatch.setenv("HTTPS_PROXY", "http://proxy.example:3128")
+    assert _remote_host("D4RL/door/human-v2") == ("proxy.example", 3128)
+    monkeypatch.setenv("NO_PROXY", "storage.googleapis.com")
+    assert _remote_host("D4RL/door/human-v2") == ("storage.googleapis.com", 443)
+    assert _remote_host("hf://farama-minari/D4RL/door/human-v2") == ("proxy.example", 3128)

@@ -72,3 +72,6 @@ def test_register_rejects_duplicates_and_bad_suites():
         register_task(spec)
     with pytest.raises(ValueError, match="unknown suite"):
         register_task(TaskSpec(id="nosuch/X", suite="nosuch", env_id="X", obs_dim=1, act_dim=1, horizon=1))
+    with pytest.raises(ValueError, match="taken by 'adroit/Door'"):  # gymnasium ids carry the name only
+        register_task(TaskSpec(id="maniskill/Door", suite="maniskill", env_id="X", obs_dim=1, act_dim=1, horizon=1))
+    assert [t.id for t in list_tasks() if t.name == "Door"] == ["adroit/Door"]
