@@ -1,7 +1,7 @@
 """The ``bench`` command line. Only this module reads argv.
 
 User errors (``BenchError``, bad arguments) print one line on stderr and exit with status 2;
-with ``--json`` a command prints exactly one JSON object on stdout and its logs on stderr.
+environment problems (``EnvironmentProblem``: driver, network, disk) one line and status 1; with ``--json`` a command prints exactly one JSON object on stdout and its logs on stderr.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import signal
 import sys
 from collections.abc import Callable
 
-from tasks.errors import BenchError
+from tasks.errors import BenchError, EnvironmentProblem
 
 
 class _Parser(argparse.ArgumentParser):
@@ -278,7 +278,8 @@ def _prepare_bases(specs, given: dict[str, str]) -> dict:
             ckpts[key] = given[spec.task]
         elif spec.base and key not in ckpts:
             print(f"base policy {spec.base} for {spec.task} ...", file=sys.stderr)
-            result, _ = obtain_base(spec.task, spec.base, spec.profile, demos_path=spec.demos)
+            result, _ = obtain_base(spec.task, spec.base, spec.profile, demos_path=spec.demos,
+                                    file_hint="--demos TASK=PATH")
             ckpts[key] = str(result.checkpoint)
     return ckpts
 
@@ -516,6 +517,9 @@ def main(argv: list[str] | None = None) -> int:
         # With --json, anything a library prints goes to stderr so stdout stays one JSON object.
         with contextlib.redirect_stdout(sys.stderr) if quiet_stdout else contextlib.nullcontext():
             return func(args)
+    except EnvironmentProblem as error:
+        print(f"bench: error: {error}", file=sys.stderr)
+        return 1
     except BenchError as error:
         print(f"bench: error: {error}", file=sys.stderr)
         return 2

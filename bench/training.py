@@ -78,6 +78,9 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     """The run's config: defaults, then the profile, then ``--steps``, then ``--set``; all
     validated before any work starts."""
     spec = get_task(task)
+    available, reason = spec.availability()
+    if not available:
+        raise BenchError(f"task {spec.id} is unavailable here: {reason}")
     if profile not in PROFILES:
         raise BenchError(f"unknown profile {profile!r}. Valid: {', '.join(PROFILES)}")
     cls = get_method(method)

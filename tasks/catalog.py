@@ -1,14 +1,13 @@
 """The paper's eight tasks (and a few fast extra ManiSkill3 tasks), as registry entries.
 
 Numbers are the paper's (Policy Decorator, ICLR 2025, appendix): horizons from ``tab:tasks``,
-H and alpha from ``tab:hp``, base-policy success from ``tab:bet_modified`` and
+base-policy success from ``tab:bet_modified`` and
 ``tab:performance_comparison``. Observation sizes are those of the installed simulators
 (ManiSkill3 3.0.1, gymnasium-robotics 1.4.2), which differ from the paper's ManiSkill2 sizes.
 """
 
 from __future__ import annotations
 
-from tasks.registry import DecoratorHparams as HP
 from tasks.registry import TaskSpec, register_task
 
 MANISKILL_HORIZON = 200
@@ -17,21 +16,18 @@ register_task(TaskSpec(
     id="maniskill/StackCube", suite="maniskill", env_id="StackCube-v1",
     control_mode="pd_ee_delta_pos", obs_dim=48, act_dim=4, horizon=MANISKILL_HORIZON,
     paper_obs_dim=55, demo_source="motion_planning", paper_num_demos=1000,
-    decorator_hparams={"bet": HP(H=1_000_000, alpha=0.03)},
     paper_base_success={"bet": 0.71, "bet_modified": 0.67, "diffusion": 0.99, "mlp": 0.0},
 ))
 register_task(TaskSpec(
     id="maniskill/PegInsertionSide", suite="maniskill", env_id="PegInsertionSide-v1",
     control_mode="pd_ee_delta_pose", obs_dim=43, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=50, demo_source="motion_planning", paper_num_demos=1000,
-    decorator_hparams={"bet": HP(H=8_000_000, alpha=0.3), "diffusion": HP(H=30_000, alpha=0.1)},
     paper_base_success={"bet": 0.15, "bet_modified": 0.13},
 ))
 register_task(TaskSpec(
     id="maniskill/TurnFaucet", suite="maniskill", env_id="TurnFaucet-v1",
     control_mode="pd_ee_delta_pose", obs_dim=33, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=43, demo_source="none", paper_num_demos=1000,
-    decorator_hparams={"bet": HP(H=500_000, alpha=0.2), "diffusion": HP(H=100_000, alpha=0.1)},
     paper_base_success={"bet": 0.41, "bet_modified": 0.35, "diffusion": 0.55, "mlp": 0.10},
     # CoTPC's split, which the paper follows: demos on 10 faucets, online on 4 novel ones.
     source_model_ids=("5002", "5021", "5023", "5028", "5029", "5045", "5047", "5051", "5056", "5063"),
@@ -43,24 +39,22 @@ register_task(TaskSpec(
     id="maniskill/PushChair", suite="maniskill", env_id="PushChair-v1",
     control_mode="base_pd_joint_vel_arm_pd_joint_vel", obs_dim=131, act_dim=20,
     horizon=MANISKILL_HORIZON, paper_obs_dim=131, paper_num_demos=1000,
-    decorator_hparams={"bet": HP(H=4_000_000, alpha=0.2), "diffusion": HP(H=300_000, alpha=0.2)},
     paper_base_success={"bet": 0.18, "bet_modified": 0.23},
     unavailable_reason="PushChair is a ManiSkill2 (SAPIEN 2) task that ManiSkill3 does not include",
 ))
 
 ADROIT = [
-    # name, obs, act, horizon, H/alpha (BeT), H/alpha (Diffusion Policy), base success (BeT, modified)
-    ("Door", 39, 28, 300, HP(100_000, 0.3), None, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}),
-    ("Pen", 45, 24, 200, HP(100_000, 0.3), HP(100_000, 0.2), {"bet": 0.65, "bet_modified": 0.63}),
-    ("Hammer", 46, 26, 400, HP(100_000, 0.3), HP(100_000, 0.1), {"bet": 0.23, "bet_modified": 0.21}),
-    ("Relocate", 39, 30, 400, HP(100_000, 0.2), HP(300_000, 0.1), {"bet": 0.20, "bet_modified": 0.13}),
+    # name, obs, act, horizon, base success (BeT, modified)
+    ("Door", 39, 28, 300, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}),
+    ("Pen", 45, 24, 200, {"bet": 0.65, "bet_modified": 0.63}),
+    ("Hammer", 46, 26, 400, {"bet": 0.23, "bet_modified": 0.21}),
+    ("Relocate", 39, 30, 400, {"bet": 0.20, "bet_modified": 0.13}),
 ]
-for name, obs_dim, act_dim, horizon, hp_bet, hp_dp, base in ADROIT:
+for name, obs_dim, act_dim, horizon, base in ADROIT:
     register_task(TaskSpec(
         id=f"adroit/{name}", suite="adroit", env_id=f"AdroitHand{name}-v1",
         obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, paper_obs_dim=obs_dim,
         demo_source="minari", minari_id=f"D4RL/{name.lower()}/human-v2", paper_num_demos=25,
-        decorator_hparams={"bet": hp_bet, **({"diffusion": hp_dp} if hp_dp else {})},
         paper_base_success=base,
     ))
 

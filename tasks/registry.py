@@ -2,7 +2,7 @@
 
 A task is registered once (``register_task``) and looked up with ``get_task``. Everything a run
 needs to know about a task before learning starts lives in its spec: where the env comes from,
-its dimensions and horizon, how success is read, the paper's hyperparameters and reference
+its dimensions and horizon, how success is read, the paper's reference
 numbers, and where its demonstrations come from.
 """
 
@@ -13,19 +13,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from tasks.errors import BenchError, unknown_choice
-
-
-@dataclass(frozen=True)
-class DecoratorHparams:
-    """Policy Decorator's two task-specific knobs (paper appendix, table ``tab:hp``).
-
-    Args:
-        H: steps of the progressive exploration schedule, eps(t) = min(t / H, 1).
-        alpha: bound of the residual action, a = a_base + alpha * tanh(.).
-    """
-
-    H: int
-    alpha: float
 
 
 @dataclass(frozen=True)
@@ -41,7 +28,6 @@ class TaskSpec:
         act_dim: action size; actions live in [-1, 1]^act_dim.
         horizon: episode length limit in simulator steps (the paper's, appendix ``tab:tasks``).
         success_signal: how success is read, documented for users.
-        decorator_hparams: paper H and alpha per base-policy architecture.
         paper_base_success: the paper's offline success rates of its base policies (references).
         paper_obs_dim: the observation size the paper reports (ManiSkill2 differs from ManiSkill3).
         demo_source: ``motion_planning`` (generated here), ``minari`` or ``none``.
@@ -62,7 +48,6 @@ class TaskSpec:
     horizon: int
     control_mode: str | None = None
     success_signal: str = 'info["success"] at the step'
-    decorator_hparams: dict[str, DecoratorHparams] = field(default_factory=dict)
     paper_base_success: dict[str, float] = field(default_factory=dict)
     paper_obs_dim: int | None = None
     demo_source: str = "none"

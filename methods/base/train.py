@@ -220,7 +220,7 @@ QUICK_NUM_DEMOS = 100  # generated ManiSkill demos used by the quick profile by 
 def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
                 seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
                 num_demos: int | None = None, force: bool = False,
-                progress: bool = True) -> tuple[BaseTrainResult, DemoResult]:
+                progress: bool = True, file_hint: str = "--demos PATH") -> tuple[BaseTrainResult, DemoResult]:
     """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
 
     Args:
@@ -233,6 +233,7 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
         num_demos: demos to use (generated: how many to generate; files: the first N).
         force: retrain even if stored.
         progress: progress bars on a terminal.
+        file_hint: how the calling command takes a demonstration file (for error messages).
     """
     from tasks.demos import data_dir, obtain
     from tasks.registry import get_task
@@ -242,9 +243,9 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
     generated = demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
     if generated:
         num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
-        demos = obtain(spec, num=num, progress=progress)
+        demos = obtain(spec, num=num, progress=progress, file_hint=file_hint)
     else:
-        demos = obtain(spec, from_path=demos_path, minari_id=minari_id)
+        demos = obtain(spec, from_path=demos_path, minari_id=minari_id, file_hint=file_hint)
         config = replace(config, num_demos=num_demos) if num_demos else config
     result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
     return result, demos

@@ -33,7 +33,7 @@ def _script(tmp_path, body):
 def test_missing_vulkan_driver_is_one_line_before_any_worker(tmp_path):
     out, seconds = _run([str(BENCH), "demos", "maniskill/StackCube", "--num", "2", "--workers", "2"],
                         tmp_path, VK_ICD_FILENAMES=MISSING_DRIVER)
-    assert out.returncode in (1, 2), out.stderr  # 1 once bench/cli.py maps EnvironmentProblem
+    assert out.returncode == 1, out.stderr  # an environment problem
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
     assert "no usable Vulkan device" in lines[0] and MISSING_DRIVER in lines[0]

@@ -92,7 +92,7 @@ def test_offline_download_fails_fast_in_one_line(tmp_path):
                          capture_output=True, text=True, timeout=120, env=env)
     seconds = time.time() - start
     lines = out.stderr.strip().splitlines()
-    assert out.returncode in (1, 2) and len(lines) == 1, out.stderr  # 1 once the CLI maps EnvironmentProblem
+    assert out.returncode == 1 and len(lines) == 1, out.stderr  # an environment problem
     assert "could not download Minari dataset 'D4RL/door/human-v2' (no network: cannot reach hub.invalid:443" \
         in lines[0]
     assert "--from PATH" in lines[0] and "minari download D4RL/door/human-v2" in lines[0]

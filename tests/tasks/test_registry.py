@@ -15,8 +15,10 @@ def test_paper_tasks_registered_with_paper_numbers():
     stack = get_task("maniskill/StackCube")
     assert (stack.env_id, stack.control_mode, stack.act_dim, stack.horizon) == (
         "StackCube-v1", "pd_ee_delta_pos", 4, 200)
-    assert stack.decorator_hparams["bet"].H == 1_000_000
-    assert stack.decorator_hparams["bet"].alpha == 0.03
+    from methods.plugins.policy_decorator import paper_hparams
+
+    assert paper_hparams(stack.id, "bet", chunked=False) == (1_000_000, 0.03)
+    assert paper_hparams("adroit/Pen", "cnn", chunked=True) == (100_000, 0.2)  # Diffusion Policy's entry
     assert stack.paper_base_success["bet"] == 0.71
     assert [get_task(f"adroit/{n}").horizon for n in ("Door", "Pen", "Hammer", "Relocate")] == [
         300, 200, 400, 400]
