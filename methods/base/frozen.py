@@ -5,6 +5,10 @@ history (padded at episode start by repeating the first observation, as training
 and, for chunked policies, a queue of the remaining actions of the current chunk. Online
 methods call ``act`` once per env step, ``reset(mask)`` for envs that started a new episode, and
 ``peek(next_obs)`` for the base action at a next observation without changing any state.
+
+Rollout modes: ``eval`` (the network in eval mode, the default) or ``dropout`` (dropout kept on
+while acting, as the official Policy Decorator code runs BeT: a stochastic base). Dropout masks
+come from the policy's own seeded generator, never from torch's global RNG.
 """
 
 from __future__ import annotations
@@ -16,11 +20,22 @@ from pathlib import Path
 
 import torch
 
-from methods.base.models import BaseModel, get_arch
+from methods.base.models import BaseModel, dropout_archs, get_arch
 from tasks.dataset import NormStats
-from tasks.errors import BenchError
+from tasks.errors import BenchError, unknown_choice
 
 CHECKPOINT_FORMAT = 1
+ROLLOUT_MODES = ("eval", "dropout")
+
+
+def check_rollout_mode(model: BaseModel, mode: str) -> str:
+    """``mode`` if ``model`` can act in it; a one-line ``BenchError`` otherwise."""
+    if mode not in ROLLOUT_MODES:
+        raise unknown_choice("rollout mode", mode, ROLLOUT_MODES)
+    if mode == "dropout" and not model.dropout_rate() > 0:
+        raise BenchError(f"rollout mode 'dropout' needs a base with dropout ({', '.join(dropout_archs())} "
+                         f"with dropout > 0); this {model.arch_name} has none")
+    return mode
 
 
 class Normalizer:
@@ -48,22 +63,25 @@ class FrozenPolicy:
     """A trained base model, frozen, acting in N envs at once.
 
     Args:
-        model: the network (put in eval mode, gradients off).
+        model: the network (gradients off; eval mode, or train mode in ``dropout``).
         stats: the normalisation statistics it was trained with.
         num_envs: how many envs it acts in.
         seed: seeds the sampling of stochastic models (Diffusion Policy's noise).
         task_id: the task it was trained on (checked by online methods).
+        rollout_mode: ``eval`` or ``dropout`` (see the module docstring).
     """
 
     def __init__(self, model: BaseModel, stats: NormStats, num_envs: int, seed: int = 0,
-                 task_id: str | None = None):
+                 task_id: str | None = None, rollout_mode: str = "eval"):
+        self.rollout_mode = check_rollout_mode(model, rollout_mode)
+        self._dropout = rollout_mode == "dropout"
         self.model = model.eval().requires_grad_(False)
         self.norm = Normalizer(stats)
         self.num_envs, self.task_id = num_envs, task_id
         self.obs_dim, self.act_dim = model.obs_dim, model.act_dim
         self.history_len = model.obs_horizon
         self.chunk_len = model.act_horizon
-        self.stochastic = model.stochastic
+        self.stochastic = model.stochastic or self._dropout
         self.generator = torch.Generator().manual_seed(seed)
         self.peek_generator = torch.Generator().manual_seed(seed + 1)
         self._history = torch.zeros(num_envs, self.history_len, self.obs_dim)
@@ -115,7 +133,17 @@ class FrozenPolicy:
 
     def _predict(self, history: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         start = time.perf_counter()
-        out = self.model.predict(history, generator)
+        if self.model.training != self._dropout:  # set per call: policies may share one model
+            self.model.train(self._dropout)
+        if self._dropout:
+            # torch's dropout draws from the global RNG: seed it from our generator inside a fork,
+            # so the masks depend on this policy's seed alone and the caller's RNG is untouched
+            seed = int(torch.randint(2**62, (), generator=generator))
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                out = self.model.predict(history, generator)
+        else:
+            out = self.model.predict(history, generator)
         self.compute_seconds += time.perf_counter() - start
         return out
 
@@ -162,9 +190,13 @@ class FrozenPolicy:
         """Per-env histories, queues and sampling RNGs, so a resumed rollout continues exactly."""
         return {"history": self._history.clone(), "fresh": self._fresh.clone(), "queue": self._queue.clone(),
                 "queue_pos": self._queue_pos.clone(), "generator": self.generator.get_state(),
-                "peek_generator": self.peek_generator.get_state()}
+                "peek_generator": self.peek_generator.get_state(), "rollout_mode": self.rollout_mode}
 
     def load_state_dict(self, state: dict) -> None:
+        mode = state.get("rollout_mode", "eval")  # states saved before rollout modes were eval
+        if mode != self.rollout_mode:
+            raise BenchError(f"base-policy state was saved in rollout mode {mode!r}, "
+                             f"this policy acts in {self.rollout_mode!r}")
         self._history, self._fresh = state["history"].clone(), state["fresh"].clone()
         self._queue, self._queue_pos = state["queue"].clone(), state["queue_pos"].clone()
         self.generator.set_state(state["generator"])
@@ -174,14 +206,16 @@ class FrozenPolicy:
 # ---- checkpoints -------------------------------------------------------------------------------
 
 def save_checkpoint(path: str | os.PathLike, model: BaseModel, stats: NormStats, task_id: str,
-                    extra: dict | None = None) -> Path:
-    """Write model weights, config and normalisation stats atomically (a torch zip, plain types)."""
+                    extra: dict | None = None, rollout_mode: str = "eval") -> Path:
+    """Write model weights, config and normalisation stats atomically (a torch zip, plain types);
+    ``rollout_mode`` is the mode the base prefers to act in."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
     payload = {"format": CHECKPOINT_FORMAT, "arch": model.arch_name, "task": task_id,
                "obs_dim": model.obs_dim, "act_dim": model.act_dim, "config": config,
-               "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {}}
+               "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {},
+               "rollout_mode": check_rollout_mode(model, rollout_mode)}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -189,7 +223,10 @@ def save_checkpoint(path: str | os.PathLike, model: BaseModel, stats: NormStats,
 
 
 def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[BaseModel, NormStats, dict]:
-    """Read a checkpoint (``weights_only=True``); reject another task's or a malformed one."""
+    """Read a checkpoint (``weights_only=True``); reject another task's or a malformed one.
+
+    The payload's ``rollout_mode`` is the mode the base prefers ("eval" for older checkpoints).
+    """
     path = Path(path)
     if not path.is_file():
         raise BenchError(f"base-policy checkpoint not found: {path}")
@@ -209,14 +246,23 @@ def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[Bas
     except RuntimeError as error:
         first = str(error).strip().splitlines()[0]
         raise BenchError(f"checkpoint {path.name} does not fit its architecture: {first}") from None
+    payload.setdefault("rollout_mode", "eval")
     return model, NormStats.from_dict(payload["stats"]), payload
 
 
+def resolve_rollout_mode(model: BaseModel, payload: dict, requested: str | None = None) -> str:
+    """The mode to act in: ``requested``, else the checkpoint's preferred one; checked."""
+    return check_rollout_mode(model, requested or payload.get("rollout_mode", "eval"))
+
+
 def load_frozen_policy(path: str | os.PathLike, num_envs: int, task_id: str | None = None,
-                       seed: int = 0, expect_dims: tuple[int, int] | None = None) -> FrozenPolicy:
-    """Load a checkpoint as a ``FrozenPolicy``; ``expect_dims`` = (obs_dim, act_dim) of the env."""
+                       seed: int = 0, expect_dims: tuple[int, int] | None = None,
+                       rollout_mode: str | None = None) -> FrozenPolicy:
+    """Load a checkpoint as a ``FrozenPolicy``; ``expect_dims`` = (obs_dim, act_dim) of the env;
+    ``rollout_mode`` None acts in the checkpoint's preferred mode."""
     model, stats, payload = load_model(path, task_id)
     if expect_dims is not None and (model.obs_dim, model.act_dim) != tuple(expect_dims):
         raise BenchError(f"checkpoint {Path(path).name} has obs/action dims {(model.obs_dim, model.act_dim)}, "
                          f"the env has {tuple(expect_dims)}")
-    return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=payload["task"])
+    return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=payload["task"],
+                        rollout_mode=resolve_rollout_mode(model, payload, rollout_mode))

@@ -68,6 +68,7 @@ def mlp(sizes: list[int], activation: type[nn.Module] = nn.ReLU, dropout: float 
 class BaseModel(nn.Module):
     arch_name = ""
     stochastic = False  # does predict() draw random numbers
+    has_dropout = False  # does the network have dropout layers (so it can act with them on)
 
     def __init__(self, obs_dim: int, act_dim: int, config):
         super().__init__()
@@ -93,6 +94,17 @@ class BaseModel(nn.Module):
 
     def predict(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         raise NotImplementedError
+
+    def dropout_rate(self) -> float:
+        """The largest dropout probability in the network (attention dropout included)."""
+        rates = [m.p for m in self.modules() if isinstance(m, nn.Dropout)]
+        rates += [m.dropout for m in self.modules() if isinstance(m, nn.MultiheadAttention)]
+        return max(rates, default=0.0)
+
+
+def dropout_archs() -> list[str]:
+    """Architectures whose networks have dropout layers."""
+    return sorted(name for name, (cls, _) in ARCHITECTURES.items() if cls.has_dropout)
 
 
 # ---- MLP ---------------------------------------------------------------------------------------
@@ -239,6 +251,8 @@ class BeTConfig:
 @register_arch("bet", BeTConfig)
 class BeTPolicy(BaseModel):
     """minGPT over the observation window; each position predicts a bin and per-bin offsets."""
+
+    has_dropout = True
 
     def __init__(self, obs_dim, act_dim, config: BeTConfig):
         super().__init__(obs_dim, act_dim, config)
