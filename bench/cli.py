@@ -178,6 +178,21 @@ def cmd_train_base(args) -> int:
     return 0
 
 
+def cmd_probe_base(args) -> int:
+    from bench.probe import NOISE, OFFSETS, parse_sizes, probe_base, render_probe
+
+    rows = probe_base(args.task, args.arch, args.ckpt,
+                      noise=NOISE if args.noise is None else parse_sizes(args.noise),
+                      offsets=OFFSETS if args.offsets is None else parse_sizes(args.offsets),
+                      episodes=args.episodes, seed=args.seed, rollout_mode=args.rollout_mode,
+                      num_envs=args.envs, progress=True)
+    if args.json:
+        _emit_json({"task": args.task, "checkpoint": args.ckpt, "rows": rows})
+    else:
+        print(render_probe(rows), end="")
+    return 0
+
+
 def cmd_train(args) -> int:
     from bench.training import train_online
 
@@ -414,6 +429,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report the evaluated checkpoint closest to this success (a weak base)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_train_base)
+
+    p = sub.add_parser("probe-base", help="success of a base policy under action noise and offsets")
+    p.add_argument("task", help="task id, e.g. adroit/Door")
+    p.add_argument("--ckpt", required=True, help="base checkpoint (bench train-base prints its path)")
+    p.add_argument("--arch", default=None, choices=base_archs, help="fail unless the checkpoint is this architecture")
+    p.add_argument("--noise", default=None, metavar="S,S,...",
+                   help="sigmas of N(0, s) noise on every action dim (default 0.01,0.02,0.05,0.1)")
+    p.add_argument("--offsets", default=None, metavar="S,S,...",
+                   help="constant offsets on every action dim, each run as +s and -s (default 0.01,0.02,0.05)")
+    p.add_argument("--episodes", type=int, default=50, help="fixed-seed episodes per condition (default 50)")
+    p.add_argument("--envs", type=int, default=10, help="parallel envs (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seeds, base sampling and noise (default 0)")
+    p.add_argument("--rollout-mode", default=None, choices=["eval", "dropout"],
+                   help="how the base acts: eval, or dropout kept on (BeT); default: the checkpoint's (eval)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_probe_base)
 
     p = sub.add_parser("train", help="one online run: a method refines a base policy on a task")
     p.add_argument("task", help="task id, e.g. adroit/Door")
