@@ -77,7 +77,10 @@ def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
         "out = pathlib.Path(sys.argv[sys.argv.index('--out') + 1]); out.mkdir(parents=True, exist_ok=True)\n"
         f"m = pathlib.Path({str(marks)!r}) / out.parent.name; start = time.time(); time.sleep(0.6)\n"
         "(pathlib.Path(str(m) + out.name)).write_text(f'{start} {time.time()}')\n"
-        "(out / 'run.json').write_text(json.dumps({'status': 'done'})); (out / 'DONE').write_text('')\n")
+        "(out / 'run.json').write_text(json.dumps({'status': 'done'}))\n"
+        "(out / 'config.json').write_text(json.dumps({'config': {'engine': {'total_steps': 1, 'eval_every': 1}}}))\n"
+        "(out / 'eval.csv').write_text('env_step,success_once,success_at_end,return,length\\n0,0,0,0,1\\n1,0,0,0,1\\n')\n"
+        "(out / 'DONE').write_text('')\n")
     import bench.executors as ex
 
     monkeypatch.setattr(ex, "_train_command", lambda spec, out, ckpt: [sys.executable, str(script), "--out",
@@ -147,7 +150,7 @@ def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
     info_path.write_text(json.dumps({**json.loads(info_path.read_text()), "provenance": {"host": socket.gethostname()}}))
     assert set(run_table(tmp_path).status) == {"done", "killed"}
     proc = subprocess.Popen([sys.executable, "-c", "import sys, time; from bench.rundir import RunLock; "
-                             "RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(60)",
+                             "lock = RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(60)",
                              str(run_dir)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "held"
     assert set(run_table(tmp_path).status) == {"done", "running"}
