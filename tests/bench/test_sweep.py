@@ -221,7 +221,7 @@ def test_rliable_intervals_are_reproducible_and_cached(tmp_path):
 
 def test_alpha_and_H_ablations_are_curves_per_value_and_components_are_bars(tmp_path):
     from bench.plots import build_ablations
-    from bench.sweep import ALPHA_GRID, H_GRID
+    from methods.plugins.policy_decorator import ALPHA_GRID, H_GRID
 
     steps = np.array([0, 100, 200])
     variants = ([f"bet-{suffix}" for kind in ("alpha", "H", "components")
