@@ -1,7 +1,8 @@
 """The ``bench`` command line. Only this module reads argv.
 
 User errors (``BenchError``, bad arguments) print one line on stderr and exit with status 2;
-environment problems (``EnvironmentProblem``: driver, network, disk) one line and status 1; with ``--json`` a command prints exactly one JSON object on stdout and its logs on stderr.
+environment problems (``EnvironmentProblem``: driver, network, disk) one line and status 1.
+With ``--json`` a command prints exactly one JSON object on stdout and its logs on stderr.
 """
 
 from __future__ import annotations
@@ -345,7 +346,7 @@ def cmd_config(args) -> int:
     chosen = resolve(args.task, args.method, args.base, profile=args.profile, steps=args.steps, overrides=args.set)
     defaults = RunConfig(task=chosen.task, method_name=chosen.method_name, base=chosen.base,
                          base_profile=chosen.base_profile, seed=chosen.seed, method=get_method(args.method).Config())
-    rows = [r for r in describe(defaults, chosen) if r["key"].split(".")[0] in ("engine", "sac", "method")]
+    rows = [r for r in describe(defaults, chosen) if r["key"].split(".")[0] in ("base_rollout", "engine", "sac", "method")]
     if args.json:
         _emit_json({"task": chosen.task, "method": chosen.method_name, "profile": args.profile, "keys": rows})
         return 0

@@ -88,11 +88,8 @@ class LocalPool:
         self.progress = sys.stderr.isatty() if progress is None else progress
 
     def run(self, specs: list[RunSpec], out: Path, base_ckpts: dict[tuple[str, str], str]) -> list[Outcome]:
-        busy = [s for s in specs if rundir.is_held(s.run_dir(out))]  # another process writes it
-        for spec in busy:
-            print(f"[sweep] skipped, running in another process: {spec.label}", file=sys.stderr)
-        todo = [s for s in specs if _status(s, out)[0] != "done" and s not in busy]
-        outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo and s not in busy]
+        todo = [s for s in specs if _status(s, out)[0] != "done"]
+        outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo]
         running: dict[subprocess.Popen, tuple[RunSpec, float]] = {}
         env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads))
         start = time.perf_counter()
@@ -103,7 +100,8 @@ class LocalPool:
                 while todo and len(running) < self.jobs:
                     spec = todo.pop(0)
                     run_dir = spec.run_dir(out)
-                    if rundir.is_held(run_dir):  # taken by another sweep since the list was made
+                    if rundir.is_held(run_dir):  # another process (another sweep) writes it
+                        print(f"[sweep] skipped, running in another process: {spec.label}", file=sys.stderr)
                         outcomes.append(Outcome(spec, "skipped", "running in another process", 0.0))
                         continue
                     run_dir.mkdir(parents=True, exist_ok=True)

@@ -74,12 +74,13 @@ def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
 
 
 def _identity_from_path(root: Path, run_dir: Path) -> tuple:
-    """(task, method, variant, seed) from the layout, for runs whose run.json is unreadable."""
-    parts = run_dir.relative_to(root).parts if run_dir.is_relative_to(root) else run_dir.parts
-    seed = parts[-1].removeprefix("seed=") if parts else None
-    task = "/".join(parts[-5:-3]) if len(parts) >= 5 else None
-    return (task, parts[-3] if len(parts) >= 3 else None, parts[-2] if len(parts) >= 2 else None,
-            int(seed) if seed and seed.isdigit() else None)
+    """(task, method, variant, seed) from the layout ``TASK/METHOD/VARIANT/seed=K``, for runs
+    whose run.json is unreadable."""
+    parts = run_dir.relative_to(root).parts
+    if len(parts) < 5:
+        return None, None, None, None
+    seed = parts[-1].removeprefix("seed=")
+    return "/".join(parts[-5:-3]), parts[-3], parts[-2], int(seed) if seed.isdigit() else None
 
 
 def run_table(root: str | Path) -> pd.DataFrame:

@@ -58,15 +58,22 @@ class RunSpec:
 
 def ablation_points(method: str, family: str) -> list[tuple[str, tuple[str, ...]]]:
     """(variant suffix, overrides) of each point of ``method``'s ablation ``family``."""
-    from methods.method import all_ablations, get_method
+    from methods.method import get_method
 
     cls = get_method(method)
     if family not in cls.ablations:
-        families = all_ablations()
-        if family in families:
-            raise BenchError(f"ablation {family!r} is declared by {', '.join(families[family])}, not {method}")
-        raise BenchError(f"unknown ablation {family!r}. Valid: {', '.join(sorted(families))}")
+        raise BenchError(f"ablation {family!r} is declared by {', '.join(declaring(family))}, not {method}")
     return list(cls.ablations[family])
+
+
+def declaring(family: str) -> list[str]:
+    """The methods that declare ablation ``family`` (a one-line error naming the families if none)."""
+    from methods.method import all_ablations
+
+    families = all_ablations()
+    if family not in families:
+        raise BenchError(f"unknown ablation {family!r}. Valid: {', '.join(sorted(families))}")
+    return families[family]
 
 
 def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str = "quick",
@@ -92,15 +99,10 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         for name in method_names:
             get_method(name)  # one-line error with the valid names
     if ablation is not None:  # the methods that declare this family (all of them when asked for all)
-        from methods.method import all_ablations
-
-        declaring = all_ablations().get(ablation)
-        if declaring is None:
-            raise BenchError(f"unknown ablation {ablation!r}. Valid: {', '.join(sorted(all_ablations()))}")
-        method_names = [m for m in method_names if m in declaring] if methods != "all" else declaring
+        owners = declaring(ablation)
+        method_names = [m for m in method_names if m in owners]
         if not method_names:
-            raise BenchError(f"ablation {ablation!r} is declared by {', '.join(declaring)}, "
-                             f"none of --methods {methods}")
+            raise BenchError(f"ablation {ablation!r} is declared by {', '.join(owners)}, none of --methods {methods}")
     shared, per_method = _split_overrides(overrides or [], method_names)
     specs, skipped = [], []
     for spec in resolve_tasks(tasks):
@@ -116,7 +118,8 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
                 variant = "-".join(p for p in (run_base or "nobase", suffix) if p)
                 for seed in range(seeds):
                     specs.append(RunSpec(task=spec.id, method=name, seed=seed, base=run_base, profile=profile,
-                                         variant=variant, overrides=tuple(shared + per_method.get(name, [])) + extra, steps=steps,
+                                         variant=variant, overrides=(*shared, *per_method.get(name, ()), *extra),
+                                         steps=steps,
                                          demos=(demos or {}).get(spec.id, (demos or {}).get("*")),
                                          plugins=tuple(plugins or ())))
     if not specs and not skipped:

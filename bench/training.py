@@ -55,13 +55,19 @@ PAPER_STEPS, PAPER_STEPS_CHUNKED = 3_000_000, 4_000_000  # official code notes 1
 @dataclass
 class RunConfig:
     """Everything that defines a run (``--set`` reaches every section: ``sac.batch_size=256``,
-    ``method.alpha=0.1``, ``engine.eval_every=5000``)."""
+    ``method.alpha=0.1``, ``engine.eval_every=5000``, ``base_rollout=dropout``).
+
+    Args:
+        base_rollout: how the frozen base acts: ``eval`` (network in eval mode), ``dropout``
+            (BeT with dropout kept on, as the official code runs it), None: the mode its checkpoint prefers.
+    """
 
     task: str
     method_name: str
     base: str | None
     base_profile: str
     seed: int
+    base_rollout: str | None = None
     engine: EngineConfig = field(default_factory=EngineConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     method: object = None
@@ -98,6 +104,8 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     if config.engine.total_steps is None:
         total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
+    if config.base_rollout not in (None, "eval", "dropout"):
+        raise BenchError(f"--set base_rollout={config.base_rollout}: expected eval or dropout")
     if config.sac.buffer_size is not None and config.sac.buffer_size < config.engine.num_envs:
         raise BenchError(f"sac.buffer_size={config.sac.buffer_size} is below engine.num_envs="
                          f"{config.engine.num_envs}: one decision stores a row per env")
@@ -186,6 +194,9 @@ _NO_DEFAULT = object()
 
 def _default_of(key: str):
     section, _, name = key.partition(".")
+    if not name:  # a top-level RunConfig field
+        default = next((f.default for f in dataclasses.fields(RunConfig) if f.name == key), _NO_DEFAULT)
+        return _NO_DEFAULT if default is dataclasses.MISSING else default
     defaults = {"engine": EngineConfig(), "sac": SACConfig()}.get(section)
     if defaults is None or not hasattr(defaults, name):
         return _NO_DEFAULT
@@ -355,15 +366,16 @@ def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
                                                "offline_episodes": result.final_episodes}
     else:
         info = {}
-    make_base, chunk, loaded = load_base(spec, config.base, checkpoint)
+    make_base, chunk, loaded = load_base(spec, config.base, checkpoint, config.base_rollout)
     return make_base, chunk, {**loaded, **info}
 
 
-def load_base(spec, arch: str, checkpoint):
+def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None):
     """(make_base(num_envs, seed), chunk, info) for a base checkpoint of ``spec``."""
-    from methods.base.frozen import FrozenPolicy, load_model
+    from methods.base.frozen import FrozenPolicy, load_model, resolve_rollout_mode
 
     model, stats, payload = load_model(checkpoint, spec.id)
+    mode = resolve_rollout_mode(model, payload, rollout_mode)
     if payload["arch"] != arch:
         raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {arch}")
     if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
@@ -371,6 +383,6 @@ def load_base(spec, arch: str, checkpoint):
                          f"the task {(spec.obs_dim, spec.act_dim)}")
 
     def make_base(num_envs: int, seed: int) -> FrozenPolicy:
-        return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=spec.id)
+        return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=spec.id, rollout_mode=mode)
 
-    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"]}
+    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"], "rollout_mode": mode}

@@ -299,8 +299,7 @@ class Engine:
                "policy": "base" if base_alone else "learned", **result.metrics(), **extra}
         self.eval_rows.append(row)
         self.store.write_evals(self.eval_rows)
-        self._tensorboard("eval", grid_step, {k: v for k, v in row.items() if k in ("success_once", "success_at_end",
-                                                                                  "return", "length") or k in extra})
+        self._tensorboard("eval", grid_step, {**result.metrics(), **extra})
         if self.progress:
             base = self.eval_rows[0]["success_once"]
             print(f"[{self.label}] step {grid_step}/{self.cfg.total_steps}: success {row['success_once']:.2f} "

@@ -346,7 +346,6 @@ def load_plugin(path: str | Path) -> dict:
     record = {"path": str(path.resolve()), "sha256": hashlib.sha256(source).hexdigest()}
     # a name stable across processes (pickling by SLURM, reruns), unique per file and content
     name = f"bench_plugin_{path.stem}_{hashlib.sha1(record['path'].encode()).hexdigest()[:10]}"
-    before = set(_METHODS)
     if name not in sys.modules:
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
@@ -356,8 +355,7 @@ def load_plugin(path: str | Path) -> dict:
         except Exception as error:
             del sys.modules[name]
             raise BenchError(f"plugin {path} failed to import: {type(error).__name__}: {error}") from None
-    record["methods"] = sorted(set(_METHODS) - before) or sorted(
-        n for n, c in _METHODS.items() if c.__module__ == name)
+    record["methods"] = sorted(n for n, c in _METHODS.items() if c.__module__ == name)
     return record
 
 

@@ -21,6 +21,7 @@ from methods.base.frozen import FrozenPolicy, save_checkpoint
 from methods.base.models import get_arch
 from methods.method import EVAL, EXPLORE, WARMUP
 from tasks.dataset import NormStats
+from tasks.errors import BenchError
 from tasks.registry import get_task
 
 DOOR = "adroit/Door"
@@ -45,7 +46,8 @@ def engine_for(tmp_path, method, overrides=(), steps=1200, task=DOOR, arch="mlp"
     config = resolve(task, method, arch, seed=0, steps=steps, overrides=[*TINY, *overrides])
     make_base, chunk = None, 1
     if config.base:
-        make_base, chunk, _ = load_base(get_task(task), arch, ckpt or tiny_base(tmp_path, task, arch, **model_kwargs))
+        make_base, chunk, _ = load_base(get_task(task), arch, ckpt or tiny_base(tmp_path, task, arch, **model_kwargs),
+                                        config.base_rollout)
     return build_engine(config, RunFiles(tmp_path / "run"), make_base, chunk, progress=False)
 
 
@@ -359,3 +361,16 @@ def test_the_readme_method_example_runs_with_its_ablation(tmp_path):
                                   "--out", str(tmp_path / "plain"), "--json"), capture_output=True, text=True)
     assert plain.returncode == 0
     assert penalised < float(read_csv(tmp_path / "plain" / "eval.csv")[-1]["residual_abs"])  # the penalty bites
+
+
+def test_the_base_can_act_with_dropout_on_as_the_official_code(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["base_rollout=dropout"], arch="bet")
+    assert engine.method.base.rollout_mode == "dropout" and engine.method.eval_base.stochastic
+    _, _, info = load_base(get_task(DOOR), "bet", tiny_base(tmp_path, arch="bet"), "dropout")
+    assert info["rollout_mode"] == "dropout"  # recorded in run.json's base_policy
+    engine.close()
+    plain = engine_for(tmp_path / "plain", "policy_decorator", [], arch="bet")
+    assert plain.method.base.rollout_mode == "eval" and not plain.method.eval_base.stochastic
+    plain.close()
+    with pytest.raises(BenchError, match="expected eval or dropout"):
+        resolve(DOOR, "policy_decorator", "bet", overrides=["base_rollout=drop"])
