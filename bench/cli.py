@@ -118,7 +118,7 @@ def cmd_quickstart(args) -> int:
         return 1
     print("\n== a tiny Behavior Transformer on those demos (a pipeline check, not a good policy: "
           "`bench train-base` trains real ones) ==")
-    from methods.base.train import obtain_base
+    from bench.bases import obtain_base
 
     trained, _ = obtain_base("maniskill/StackCube", "bet", "quick", QUICKSTART_BASE, num_demos=args.num)
     print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
@@ -155,7 +155,7 @@ QUICKSTART_BASE = ["optim.steps=300", "optim.batch_size=64", "eval.every=300", "
 
 
 def cmd_train_base(args) -> int:
-    from methods.base.train import checkpoint_near, obtain_base
+    from bench.bases import checkpoint_near, obtain_base
 
     result, demos = obtain_base(args.task, args.arch, args.profile, args.set, args.seed,
                                 demos_path=args.demos, minari_id=args.minari,
@@ -285,7 +285,7 @@ def _task_paths(items: list[str], flag: str, default: str | None = None) -> dict
 
 def _prepare_bases(specs, given: dict[str, str]) -> dict:
     """Train (or find) each base once, before runs start, so parallel runs never train the same one."""
-    from methods.base.train import obtain_base
+    from bench.bases import obtain_base
 
     ckpts = {}
     for spec in specs:

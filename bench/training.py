@@ -358,7 +358,7 @@ def _tensorboard(folder: Path | None):
 
 def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
     if checkpoint is None:
-        from methods.base.train import obtain_base
+        from bench.bases import obtain_base
 
         result, _ = obtain_base(spec.id, config.base, config.base_profile, seed=0, demos_path=demos,
                                 progress=progress)

@@ -87,7 +87,7 @@ def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str 
     torch.set_num_threads(threads)
     spec = get_task(task)
     if base_ckpt is None:
-        from methods.base.train import obtain_base
+        from bench.bases import obtain_base
 
         base_ckpt = obtain_base(task, base, demos_path=demos, progress=False)[0].checkpoint
     make_base, chunk, _ = load_base(spec, base, base_ckpt)

@@ -1,35 +1,29 @@
 """Offline training of base policies, with periodic real-env evaluation and checkpoint selection.
 
-``train_base`` trains one architecture on one task's demonstrations, evaluates it every
-``eval_every`` steps on ``eval_episodes`` fixed-seed episodes, keeps every evaluated checkpoint
-with its success (to pick a deliberately weak one later) and the best as ``best.pt``, then
-re-evaluates the best on ``final_eval_episodes`` fresh seeds so the reported success is not
-the maximum of noisy selections. The same request (task, data, arch, config, seed) returns the
-stored run instead of training again.
+``fit`` trains one architecture on one task's demonstrations, evaluates it every ``eval.every``
+steps on ``eval.episodes`` fixed-seed episodes, hands every evaluated checkpoint with its
+success to a sink (to pick a deliberately weak one later) and marks the best, then
+re-evaluates the best on ``eval.final_episodes`` fresh seeds so the reported success is not the
+maximum of noisy selections. Where the files go is the sink's business (``bench.bases``, the
+base-policy store, which also returns a stored run instead of training again).
 """
 
 from __future__ import annotations
 
 import copy
-import csv
-import hashlib
-import json
-import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 
-from methods.base.frozen import FrozenPolicy, Normalizer, load_model, save_checkpoint
+from methods.base.frozen import FrozenPolicy, Normalizer
 from methods.base.models import BaseModel, WindowSpec, get_arch
-from methods.config import apply_overrides, to_dict
+from methods.config import apply_overrides
 from methods.evaluation import evaluate
 from tasks.dataset import DemoDataset
-from tasks.demos import DemoResult
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError, unknown_choice
 from tasks.registry import TaskSpec
@@ -156,123 +150,6 @@ class WindowSampler:
         return self.obs[self.obs_index[idx]], self.actions[self.act_index[idx]]
 
 
-def dataset_fingerprint(dataset: DemoDataset) -> str:
-    h = hashlib.sha256()
-    for e in dataset.episodes:
-        h.update(np.ascontiguousarray(e.observations).tobytes())
-        h.update(np.ascontiguousarray(e.actions).tobytes())
-    return h.hexdigest()[:16]
-
-
-def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
-    payload = json.dumps({"task": spec.id, "data": fingerprint, "config": to_dict(config)}, sort_keys=True)
-    return hashlib.sha256(payload.encode()).hexdigest()[:12]
-
-
-@dataclass
-class BaseTrainResult:
-    checkpoint: Path
-    run_dir: Path
-    best_eval_success: float
-    best_step: int
-    final_success: float
-    final_episodes: int
-    steps: int
-    wall_time: float
-    cached: bool
-    evals: list[dict]
-
-    def summary(self) -> dict:
-        return {"checkpoint": str(self.checkpoint), "run_dir": str(self.run_dir),
-                "best_eval_success": self.best_eval_success, "best_step": self.best_step,
-                "final_success": self.final_success, "eval_episodes": self.final_episodes,
-                "steps": self.steps, "wall_time": round(self.wall_time, 1), "cached": self.cached}
-
-
-def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, root: Path,
-               force: bool = False, progress: bool = True) -> BaseTrainResult:
-    """Train (or fetch from ``root``) a base policy; see the module docstring."""
-    if config.num_demos is not None:
-        if config.num_demos > dataset.num_episodes:
-            raise BenchError(f"num_demos={config.num_demos} but the dataset has {dataset.num_episodes} episodes")
-        dataset = DemoDataset(dataset.episodes[:config.num_demos], dataset.meta)
-    dataset.validate_for(spec, "demonstrations")
-    run_dir = root / spec.suite / spec.name / config.arch / run_key(spec, config, dataset_fingerprint(dataset))
-    if (run_dir / "result.json").exists() and not force:
-        return _result_from(run_dir, cached=True)
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # a partial or forced run starts over
-    tmp_dir = run_dir.with_name(run_dir.name + ".partial")
-    shutil.rmtree(tmp_dir, ignore_errors=True)
-    tmp_dir.mkdir(parents=True)
-    (tmp_dir / "config.json").write_text(json.dumps(
-        {"task": spec.id, "config": to_dict(config), "dataset": {**dataset.summary(), **_jsonable(dataset.meta)}},
-        indent=2))
-    result = _train(spec, dataset, config, tmp_dir, progress)
-    (tmp_dir / "result.json").write_text(json.dumps(result, indent=2))
-    os.replace(tmp_dir, run_dir)
-    return _result_from(run_dir, cached=False)
-
-
-QUICK_NUM_DEMOS = 100  # generated ManiSkill demos used by the quick profile by default
-
-
-def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
-                seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
-                num_demos: int | None = None, force: bool = False,
-                progress: bool = True, file_hint: str = "--demos PATH") -> tuple[BaseTrainResult, DemoResult]:
-    """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
-
-    Args:
-        task: registry id.
-        arch: ``bet``, ``diffusion``, ``mlp``, ``rnn`` or ``cnn``.
-        profile: ``quick`` or ``paper`` training settings.
-        overrides: ``key=value`` config overrides.
-        seed: training seed.
-        demos_path / minari_id: demonstrations from a file or Minari instead of the task default.
-        num_demos: demos to use (generated: how many to generate; files: the first N).
-        force: retrain even if stored.
-        progress: progress bars on a terminal.
-        file_hint: how the calling command takes a demonstration file (for error messages).
-    """
-    from tasks.demos import data_dir, obtain
-    from tasks.registry import get_task
-
-    spec = get_task(task)
-    config = resolve_config(arch, spec, profile, overrides or [], seed)  # validate before any work
-    generated = demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
-    if generated:
-        num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
-        demos = obtain(spec, num=num, progress=progress, file_hint=file_hint)
-    else:
-        demos = obtain(spec, from_path=demos_path, minari_id=minari_id, file_hint=file_hint)
-        config = replace(config, num_demos=num_demos) if num_demos else config
-    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
-    return result, demos
-
-
-def _jsonable(meta: dict) -> dict:
-    return json.loads(json.dumps(meta, default=str))
-
-
-def _result_from(run_dir: Path, cached: bool) -> BaseTrainResult:
-    r = json.loads((run_dir / "result.json").read_text())
-    return BaseTrainResult(checkpoint=run_dir / "best.pt", run_dir=run_dir, cached=cached,
-                           best_eval_success=r["best_eval_success"], best_step=r["best_step"],
-                           final_success=r["final_success"], final_episodes=r["final_episodes"],
-                           steps=r["steps"], wall_time=r["wall_time"], evals=r["evals"])
-
-
-def checkpoint_near(run_dir: Path, target_success: float) -> tuple[Path, dict]:
-    """The evaluated checkpoint whose selection success is closest to ``target_success``.
-
-    The paper also refines a deliberately weak base; every evaluated checkpoint is kept for this.
-    """
-    evals = json.loads((run_dir / "result.json").read_text())["evals"]
-    best = min(evals, key=lambda e: (abs(e["success_once"] - target_success), e["step"]))
-    return run_dir / "checkpoints" / best["checkpoint"], best
-
-
 def _lr_lambda(optim: OptimConfig):
     def f(step: int) -> float:
         if optim.warmup <= 0:
@@ -284,7 +161,16 @@ def _lr_lambda(optim: OptimConfig):
     return f
 
 
-def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_dir: Path, progress: bool) -> dict:
+class TrainSink(Protocol):
+    """Where ``fit`` puts its checkpoints and logs."""
+
+    def save_checkpoint(self, step: int, model: BaseModel, stats, task_id: str, metrics: dict) -> str: ...
+    def set_best(self, name: str) -> None: ...
+    def write_logs(self, log_rows: list[dict], evals: list[dict]) -> None: ...
+
+
+def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: TrainSink, progress: bool) -> dict:
+    """Train, evaluate and select; returns the run's result (best/final success, evaluations)."""
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     arch_cls, _ = get_arch(config.arch)
@@ -297,7 +183,7 @@ def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_di
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(o))
     ema = copy.deepcopy(model).requires_grad_(False) if o.ema_decay > 0 else None
     eval_env = make_vec_env(spec, config.eval.envs, seed=config.seed, model_split=config.eval.model_split)
-    evals, log_rows, best = [], [], (-1.0, 0)
+    evals, log_rows, best, best_model = [], [], (-1.0, 0), None
     start, losses = time.time(), []
     bar = _bar(o.steps, f"{config.arch} {spec.id}", progress)
     try:
@@ -321,26 +207,24 @@ def _train(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, run_di
                                  "wall_time": round(time.time() - start, 2)})
                 losses = []
                 bar.set_postfix(loss=f"{mean_loss:.4f}", best=f"{max(best[0], 0):.2f}")
-                _write_logs(run_dir, log_rows, evals)
+                sink.write_logs(log_rows, evals)
             if step % config.eval.every == 0 or step == o.steps:
                 policy_model = ema if ema is not None else model
                 metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed)
-                ckpt = save_checkpoint(run_dir / "checkpoints" / f"step{step}.pt", policy_model,
-                                       dataset.stats, spec.id, extra={"step": step, **metrics})
+                name = sink.save_checkpoint(step, policy_model, dataset.stats, spec.id, metrics)
                 evals.append({"step": step, "wall_time": round(time.time() - start, 2),
-                              "checkpoint": ckpt.name, **metrics})
+                              "checkpoint": name, **metrics})
                 if metrics["success_once"] > best[0]:  # strict: the first maximum is kept
-                    best = (metrics["success_once"], step)
-                    shutil.copyfile(ckpt, run_dir / "best.pt")
+                    best, best_model = (metrics["success_once"], step), copy.deepcopy(policy_model)
+                    sink.set_best(name)
                 if progress and bar.disable:  # plain lines instead of a bar in log files
                     print(f"{config.arch} {spec.id}: step {step}/{o.steps}, eval success "
                           f"{metrics['success_once']:.2f}, best {best[0]:.2f}, "
                           f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
-                _write_logs(run_dir, log_rows, evals)
+                sink.write_logs(log_rows, evals)
             bar.update(1)
         bar.close()
         train_time = time.time() - start
-        best_model, stats, _ = load_model(run_dir / "best.pt", spec.id)
         final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1)
     finally:
         eval_env.close()
@@ -362,18 +246,6 @@ def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
 def _evaluate(model: BaseModel, dataset: DemoDataset, env, episodes: int, seed: int) -> dict:
     policy = FrozenPolicy(copy.deepcopy(model), dataset.stats, env.num_envs, seed=seed)
     return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
-
-
-def _write_logs(run_dir: Path, rows: list[dict], evals: list[dict]) -> None:
-    for name, data in (("train_log.csv", rows), ("evals.csv", evals)):
-        if not data:
-            continue
-        tmp = run_dir / (name + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(data[0]))
-            writer.writeheader()
-            writer.writerows(data)
-        os.replace(tmp, run_dir / name)
 
 
 def _bar(total: int, label: str, enabled: bool):

@@ -19,7 +19,7 @@ TINY = ["optim.steps=250", "eval.every=250", "eval.episodes=2", "eval.final_epis
 def pen_base():
     if not PEN_DEMOS.is_file():
         pytest.skip(f"needs the shared Adroit demos at {PEN_DEMOS}")
-    from methods.base.train import obtain_base
+    from bench.bases import obtain_base
 
     result, _ = obtain_base("adroit/Pen", "mlp", overrides=TINY, demos_path=str(PEN_DEMOS), progress=False)
     return result.checkpoint

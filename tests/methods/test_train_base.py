@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
+from bench.bases import checkpoint_near
 from bench.cli import main
 from methods.base.frozen import load_frozen_policy
-from methods.base.train import checkpoint_near
 from tests.conftest import write_flat_npz
 
 TINY = ["--set", "optim.steps=20", "--set", "eval.every=10", "--set", "eval.episodes=2",

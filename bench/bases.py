@@ -1,0 +1,166 @@
+"""The base-policy store: where trained base policies live and how they are found again.
+
+    $BENCH_DATA/base/<suite>/<Task>/<arch>/<key>/
+        config.json          task, resolved training config, dataset summary
+        evals.csv            one row per selection evaluation (step, success, checkpoint)
+        train_log.csv        loss and learning rate every 100 steps
+        checkpoints/stepN.pt every evaluated checkpoint (to pick a deliberately weak one)
+        best.pt              the first checkpoint with the best selection success
+        result.json          written last: best and final success, evaluations
+
+``key`` hashes the task, the demonstrations and the training config, so the same request
+returns the stored run instead of training again. A run is trained in ``<key>.partial`` and
+renamed when complete, so a killed training never leaves a run that looks finished.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from bench.rundir import atomic_write, csv_text, read_json, write_json
+from methods.base.frozen import save_checkpoint
+from methods.base.train import BaseTrainConfig, fit, resolve_config
+from methods.config import to_dict
+from tasks.dataset import DemoDataset
+from tasks.demos import DemoResult
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec
+
+QUICK_NUM_DEMOS = 100  # generated ManiSkill demos used by the quick profile by default
+RESULT, BEST = "result.json", "best.pt"
+
+
+@dataclass
+class BaseTrainResult:
+    checkpoint: Path
+    run_dir: Path
+    best_eval_success: float
+    best_step: int
+    final_success: float
+    final_episodes: int
+    steps: int
+    wall_time: float
+    cached: bool
+    evals: list[dict]
+
+    def summary(self) -> dict:
+        return {"checkpoint": str(self.checkpoint), "run_dir": str(self.run_dir),
+                "best_eval_success": self.best_eval_success, "best_step": self.best_step,
+                "final_success": self.final_success, "eval_episodes": self.final_episodes,
+                "steps": self.steps, "wall_time": round(self.wall_time, 1), "cached": self.cached}
+
+
+class BaseRunFiles:
+    """The sink ``methods.base.train.fit`` writes a base run through."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = Path(run_dir)
+
+    def save_checkpoint(self, step: int, model, stats, task_id: str, metrics: dict) -> str:
+        path = save_checkpoint(self.run_dir / "checkpoints" / f"step{step}.pt", model, stats, task_id,
+                               extra={"step": step, **metrics})
+        return path.name
+
+    def set_best(self, name: str) -> None:
+        atomic_write(self.run_dir / BEST, (self.run_dir / "checkpoints" / name).read_bytes())
+
+    def write_logs(self, log_rows: list[dict], evals: list[dict]) -> None:
+        for name, rows in (("train_log.csv", log_rows), ("evals.csv", evals)):
+            if rows:
+                atomic_write(self.run_dir / name, csv_text(rows))
+
+
+def dataset_fingerprint(dataset: DemoDataset) -> str:
+    h = hashlib.sha256()
+    for e in dataset.episodes:
+        h.update(np.ascontiguousarray(e.observations).tobytes())
+        h.update(np.ascontiguousarray(e.actions).tobytes())
+    return h.hexdigest()[:16]
+
+
+def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
+    payload = json.dumps({"task": spec.id, "data": fingerprint, "config": to_dict(config)}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, root: Path,
+               force: bool = False, progress: bool = True) -> BaseTrainResult:
+    """Train (or fetch from ``root``) a base policy."""
+    if config.num_demos is not None:
+        if config.num_demos > dataset.num_episodes:
+            raise BenchError(f"num_demos={config.num_demos} but the dataset has {dataset.num_episodes} episodes")
+        dataset = DemoDataset(dataset.episodes[:config.num_demos], dataset.meta)
+    dataset.validate_for(spec, "demonstrations")
+    run_dir = root / spec.suite / spec.name / config.arch / run_key(spec, config, dataset_fingerprint(dataset))
+    if (run_dir / RESULT).exists() and not force:
+        return _result_from(run_dir, cached=True)
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a forced run starts over
+    partial = run_dir.with_name(run_dir.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    meta = json.loads(json.dumps(dataset.meta, default=str))
+    write_json(partial / "config.json", {"task": spec.id, "config": to_dict(config),
+                                         "dataset": {**dataset.summary(), **meta}})
+    result = fit(spec, dataset, config, BaseRunFiles(partial), progress)
+    write_json(partial / RESULT, result)
+    os.replace(partial, run_dir)
+    return _result_from(run_dir, cached=False)
+
+
+def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
+                seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
+                num_demos: int | None = None, force: bool = False,
+                progress: bool = True, file_hint: str = "--demos PATH") -> tuple[BaseTrainResult, DemoResult]:
+    """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
+
+    Args:
+        task: registry id.
+        arch: ``bet``, ``diffusion``, ``mlp``, ``rnn`` or ``cnn``.
+        profile: ``quick`` or ``paper`` training settings.
+        overrides: ``key=value`` config overrides.
+        seed: training seed.
+        demos_path / minari_id: demonstrations from a file or Minari instead of the task default.
+        num_demos: demos to use (generated: how many to generate; files: the first N).
+        force: retrain even if stored.
+        progress: progress bars on a terminal.
+        file_hint: how the calling command takes a demonstration file (for error messages).
+    """
+    from tasks.demos import data_dir, obtain
+    from tasks.registry import get_task
+
+    spec = get_task(task)
+    config = resolve_config(arch, spec, profile, overrides or [], seed)  # validate before any work
+    generated = demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
+    if generated:
+        num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
+        demos = obtain(spec, num=num, progress=progress, file_hint=file_hint)
+    else:
+        demos = obtain(spec, from_path=demos_path, minari_id=minari_id, file_hint=file_hint)
+        config = replace(config, num_demos=num_demos) if num_demos else config
+    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
+    return result, demos
+
+
+def _result_from(run_dir: Path, cached: bool) -> BaseTrainResult:
+    r = read_json(run_dir / RESULT)
+    return BaseTrainResult(checkpoint=run_dir / BEST, run_dir=run_dir, cached=cached,
+                           best_eval_success=r["best_eval_success"], best_step=r["best_step"],
+                           final_success=r["final_success"], final_episodes=r["final_episodes"],
+                           steps=r["steps"], wall_time=r["wall_time"], evals=r["evals"])
+
+
+def checkpoint_near(run_dir: Path, target_success: float) -> tuple[Path, dict]:
+    """The evaluated checkpoint whose selection success is closest to ``target_success``.
+
+    The paper also refines a deliberately weak base; every evaluated checkpoint is kept for this.
+    """
+    evals = read_json(Path(run_dir) / RESULT)["evals"]
+    best = min(evals, key=lambda e: (abs(e["success_once"] - target_success), e["step"]))
+    return Path(run_dir) / "checkpoints" / best["checkpoint"], best
