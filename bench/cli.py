@@ -367,7 +367,8 @@ def cmd_plot(args) -> int:
 
     table = load_results(args.results)
     out = Path(args.out) if args.out else Path(args.results) / "figures"
-    paths = make_figures(table, out, cache_dir=Path(args.results) / ".cache", metric=args.metric, reps=args.reps)
+    paths = make_figures(table, out, cache_dir=Path(args.results) / ".cache", metric=args.metric, reps=args.reps,
+                         reference=args.reference)
     if args.json:
         _emit_json({"figures": [str(p) for p in paths]})
     else:
@@ -517,6 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    p.add_argument("--reference", default="policy_decorator",
+                   help="the method whose probability of improving on the others is drawn (default policy_decorator)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plot)
 

@@ -32,7 +32,7 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 from bench import aggregate  # noqa: E402
 from bench.results import number, variant_params  # noqa: E402
 
-REFERENCE = "policy_decorator"
+REFERENCE = "policy_decorator"  # default method listed first and compared with the others (--reference)
 
 
 def _save(fig, out: Path, name: str) -> list[Path]:
@@ -260,12 +260,13 @@ def _intervals_figure(final: dict, names: list[str], colors: dict, title: str, r
     return fig
 
 
-def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000) -> list[Path]:
+def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000,
+                      reference_method: str = REFERENCE) -> list[Path]:
     from rliable import plot_utils
 
     final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
     full, _, steps = aggregate.score_arrays(curves, final_only=False)
-    names = sorted(final, key=lambda n: (n.split("/")[0] != REFERENCE, n))
+    names = sorted(final, key=lambda n: (n.split("/")[0] != reference_method, n))
     palette = _colors([label for _, _, label in _algorithms(curves)])
     colors = {n: palette.get(n, palette.get(n.replace("/", " (") + ")", "0.5")) for n in names}
     paths = _save(_intervals_figure(final, names, colors, f"{len(tasks)} tasks", reps, cache_dir), out, "aggregate")
@@ -291,7 +292,7 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     ax.legend([Line2D([], [], color=colors[n], lw=2) for n in names], names, fontsize=8, frameon=False)
     paths += _save(fig, out, "profile")
 
-    reference = next((n for n in names if n.split("/")[0] == REFERENCE), None)
+    reference = next((n for n in names if n.split("/")[0] == reference_method), None)
     if reference is not None and len(names) > 1:
         poi = aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir)
         ax = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
@@ -303,7 +304,9 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
 
 
 def make_figures(table: pd.DataFrame, out: Path, cache_dir: Path, metric: str = "success_once",
-                 reps: int = 2_000, warn=print) -> list[Path]:
+                 reps: int = 2_000, warn=print, reference: str = REFERENCE) -> list[Path]:
+    """Every figure the results hold; ``reference``: the method whose probability of improving
+    on each other method is drawn."""
     from bench.results import align
 
     curves = align(table, metric, warn=warn)
@@ -312,7 +315,7 @@ def make_figures(table: pd.DataFrame, out: Path, cache_dir: Path, metric: str = 
     tasks = curves.index.get_level_values("task").nunique()
     seeds = curves.groupby(level=["task", "method", "variant"]).size().min()
     if seeds >= 2 and tasks >= 1:
-        paths += aggregate_figures(curves, out, cache_dir, reps=reps)
+        paths += aggregate_figures(curves, out, cache_dir, reps=reps, reference_method=reference)
     else:
         warn("note: rliable aggregates need >= 2 seeds per cell; skipped", file=__import__("sys").stderr)
     return paths

@@ -198,6 +198,13 @@ def test_plots_have_one_panel_per_task_and_are_written(tmp_path):
                  "improvement"):
         assert {f"{stem}.png", f"{stem}.pdf"} <= names
     assert all(p.stat().st_size > 1000 for p in paths)
+    # another reference method: its improvement figure; a method not in the results: none
+    jsrl = make_figures(table, tmp_path / "fig_jsrl", cache_dir=tmp_path / "cache", reps=200,
+                        warn=lambda *a, **k: None, reference="jsrl")
+    assert "improvement.png" in {p.name for p in jsrl}
+    none = make_figures(table, tmp_path / "fig_none", cache_dir=tmp_path / "cache", reps=200,
+                        warn=lambda *a, **k: None, reference="rlpd")
+    assert "improvement.png" not in {p.name for p in none}
 
 
 def test_rliable_intervals_are_reproducible_and_cached(tmp_path):
