@@ -1,15 +1,8 @@
 """Developer sessions: `nox -s tests` (everything), `nox -s fast` (no slow tests), `nox -s lint`."""
 
-import os
-
 import nox
 
-nox.options.sessions = ["lint", "tests"]
-
-# One torch thread unless the caller says otherwise: the test models are tiny, and on a busy
-# 2-core machine torch's default 2 OpenMP threads thrash (measured: tests/methods 70 s -> 23 s,
-# the BeT determinism test 173 s -> 10 s).
-THREADS = {} if "OMP_NUM_THREADS" in os.environ else {"OMP_NUM_THREADS": "1"}
+nox.options.sessions = ["lint", "tests"]  # tests/conftest.py defaults torch to one thread
 
 
 def _install(session: nox.Session) -> None:
@@ -21,14 +14,14 @@ def _install(session: nox.Session) -> None:
 @nox.session
 def tests(session: nox.Session) -> None:
     _install(session)
-    session.run("pytest", *session.posargs, env=THREADS)
+    session.run("pytest", *session.posargs)
 
 
 @nox.session
 def fast(session: nox.Session) -> None:
     """The suite without tests marked slow (each over ~20 s); extra arguments go to pytest."""
     _install(session)
-    session.run("pytest", "-m", "not slow", *session.posargs, env=THREADS)
+    session.run("pytest", "-m", "not slow", *session.posargs)
 
 
 @nox.session

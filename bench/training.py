@@ -249,14 +249,17 @@ def _prepare(run_dir: Path, state: rundir.RunState, config: dict) -> tuple[dict,
             raise BenchError(f"{run_dir} holds a run with a different config ({differs}); "
                              "use another --out or --force")
     info = dict(state.info)
+    old_total = state.config.get("config", {}).get("engine", {}).get("total_steps")
+    new_total = config["engine"]["total_steps"]
     if state.status == "done":
-        old_total = state.config["config"]["engine"]["total_steps"]
-        new_total = config["engine"]["total_steps"]
         if new_total <= old_total:
             return {"skip": True}, notes
         (run_dir / rundir.DONE).unlink()  # an extension: continue from the last checkpoint
         info.setdefault("extensions", []).append({"from": old_total, "to": new_total,
                                                   "at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    elif state.status != "damaged" and old_total is not None and new_total < old_total:
+        raise BenchError(f"{run_dir} holds an unfinished run of {old_total} steps; a smaller --steps "
+                         f"({new_total}) would end it off its evaluation grid: use another --out or --force")
     elif state.status == "damaged":
         notes.append({"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "problems": state.problems})
         (run_dir / rundir.DONE).unlink(missing_ok=True)

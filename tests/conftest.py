@@ -1,7 +1,12 @@
 import os
 
-import numpy as np
-import pytest
+# One torch thread unless the caller says otherwise, set before any test imports torch (and
+# inherited by the CLI subprocesses tests start): the test models are tiny, and torch's default
+# threads thrash a busy 2-core machine (measured: tests/methods 70 s -> 23 s).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session", autouse=True)
