@@ -45,6 +45,8 @@ def _evals(run_dir):
 def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     out = tmp_path / "sweep"
     sets = [x for o in TINY for x in ("--set", o)]
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).parent).stdout.strip()
     submitted = _bench("run", "--methods", "sac", "--tasks", "adroit/Door", "--seeds", "2", "--steps", "3000",
                        *sets, "--executor", "slurm", "--cpus-per-run", "1", "--mem-gb", "2", "--time-min", "10",
                        "--out", str(out), "--json", timeout=120)
@@ -72,9 +74,7 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     # jobs run the code frozen at submission, and record it and their job id
     code = Path(info["provenance"]["code_snapshot"])
     assert code.parent == (out / ".submitit" / "code").resolve() and (code / "bench" / "cli.py").exists()
-    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                          cwd=Path(__file__).parent).stdout.strip()
-    assert info["provenance"]["git_commit"] == (head or None)
+    assert info["provenance"]["git_commit"] == (head or None)  # the commit at submission
     assert info["provenance"]["slurm_array_job_id"] == ids[1].split("_")[0]
     status = _bench("status", str(out), "--json")
     assert json.loads(status.stdout)["counts"] == {"done": 2}
