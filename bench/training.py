@@ -171,17 +171,18 @@ def cpu_model() -> str:
 
 # ---- the run ------------------------------------------------------------------------------------
 
-def _same_config(stored: dict, current: dict, path: str = "") -> str | None:
+def _same_config(stored: dict, current: dict, defaults: dict, path: str = "") -> str | None:
     """The first key where two resolved configs differ (None if they agree). A key the stored
-    config lacks is fine when the current value is its default: fields added to bench later
-    must not orphan old runs. ``engine.total_steps`` may grow (an extension)."""
+    config lacks is fine when the current value is its default (``defaults``, same shape): fields
+    added to bench later must not orphan old runs. ``engine.total_steps`` may differ (an extension)."""
     for key, value in current.items():
         full = f"{path}{key}"
         if key not in stored:
-            if value != _default_of(full):
+            if not isinstance(defaults, dict) or defaults.get(key, _NO_DEFAULT) != value:
                 return full
         elif isinstance(value, dict) and isinstance(stored[key], dict):
-            differs = _same_config(stored[key], value, full + ".")
+            differs = _same_config(stored[key], value, defaults.get(key, {}) if isinstance(defaults, dict) else {},
+                                   full + ".")
             if differs:
                 return differs
         elif stored[key] != value and full != "engine.total_steps":
@@ -192,15 +193,11 @@ def _same_config(stored: dict, current: dict, path: str = "") -> str | None:
 _NO_DEFAULT = object()
 
 
-def _default_of(key: str):
-    section, _, name = key.partition(".")
-    if not name:  # a top-level RunConfig field
-        default = next((f.default for f in dataclasses.fields(RunConfig) if f.name == key), _NO_DEFAULT)
-        return _NO_DEFAULT if default is dataclasses.MISSING else default
-    defaults = {"engine": EngineConfig(), "sac": SACConfig()}.get(section)
-    if defaults is None or not hasattr(defaults, name):
-        return _NO_DEFAULT
-    return json.loads(json.dumps(getattr(defaults, name)))
+def _defaults(config: RunConfig) -> dict:
+    """The dataclass defaults of every field of ``config``'s sections."""
+    return to_dict(RunConfig(task=config.task, method_name=config.method_name, base=config.base,
+                             base_profile=config.base_profile, seed=config.seed,
+                             method=type(config.method)()))
 
 
 def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
@@ -220,7 +217,7 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         if force:
             _clear(run_dir)
         state = rundir.inspect(run_dir)
-        info, notes = _prepare(run_dir, state, config_dict["config"])
+        info, notes = _prepare(run_dir, state, config_dict["config"], _defaults(config))
         if info.get("skip"):
             return {**state.info.get("summary", {}), "run_dir": str(run_dir), "status": "done", "skipped": True}
         spec, cls = get_task(config.task), get_method(config.method_name)
@@ -240,11 +237,11 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         return _run(config, run_dir, info, make_base, chunk, progress)
 
 
-def _prepare(run_dir: Path, state: rundir.RunState, config: dict) -> tuple[dict, list[dict]]:
+def _prepare(run_dir: Path, state: rundir.RunState, config: dict, defaults: dict) -> tuple[dict, list[dict]]:
     """run.json to continue from, and what was repaired; ``{"skip": True}`` for a done run."""
     notes = []
     if state.config and "config" in state.config:
-        differs = _same_config(state.config["config"], config)
+        differs = _same_config(state.config["config"], config, defaults)
         if differs:
             raise BenchError(f"{run_dir} holds a run with a different config ({differs}); "
                              "use another --out or --force")

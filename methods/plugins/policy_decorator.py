@@ -69,6 +69,9 @@ class DecoratorConfig:
     residual: learn a residual on the base (off: the learned policy acts instead of the base).
     progressive: the progressive exploration schedule (off: the residual is always used).
     bounded: scale the residual by alpha (off: alpha = 1).
+    alpha_from_demos: with alpha None, set alpha to the mean over action dims of the demonstrations'
+        per-dimension action std (from the base's checkpoint), the paper's rule of thumb ("close to the
+        action scale observed in the demonstration dataset", section 5.3); off: the paper's table.
     """
 
     alpha: float | None = None
@@ -78,6 +81,7 @@ class DecoratorConfig:
     residual: bool = True
     progressive: bool = True
     bounded: bool = True
+    alpha_from_demos: bool = False
 
     def __post_init__(self):
         if self.alpha is not None and self.alpha <= 0:
@@ -102,7 +106,12 @@ class PolicyDecorator(ResidualMethod):
         super().__init__(cfg, ctx)
         default_H, default_alpha = paper_hparams(ctx.spec.id, ctx.base_arch, self.chunk > 1)
         self.H = default_H if cfg.H is None else cfg.H
-        alpha = default_alpha if cfg.alpha is None else cfg.alpha
+        if cfg.alpha is not None:
+            alpha = cfg.alpha
+        elif cfg.alpha_from_demos:
+            alpha = float(self.base.norm.stats.act_std.mean())
+        else:
+            alpha = default_alpha
         self.alpha = alpha if cfg.bounded else 1.0
         self.eps = 0.0
         self.used_fraction = 0.0

@@ -145,6 +145,11 @@ def test_damaged_done_run_is_repaired_and_a_done_run_is_extended_exactly(tmp_pat
     info = json.loads((run / rundir.INFO).read_text())
     assert info["extensions"][0]["from"] == 1200 and info["extensions"][0]["to"] == 2400
     assert rundir.inspect(run).status == "done"
+    # a run written before a field existed (here: a method option) is still the same run
+    stored = json.loads((run / rundir.CONFIG).read_text())
+    del stored["config"]["method"]["alpha_from_demos"], stored["config"]["sac"]["entropy_backup"]
+    (run / rundir.CONFIG).write_text(json.dumps(stored))
+    assert _train(tmp_path, run, steps=2400)["skipped"] is True
     with pytest.raises(BenchError, match=r"different config \(sac.batch_size\)"):
         train_online(DOOR, "policy_decorator", "mlp", steps=2400, overrides=[*TINY, "method.H=1000",
                      "sac.batch_size=32"], out=run, base_checkpoint=tiny_base(tmp_path), progress=False)

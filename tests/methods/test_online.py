@@ -374,3 +374,12 @@ def test_the_base_can_act_with_dropout_on_as_the_official_code(tmp_path):
     plain.close()
     with pytest.raises(BenchError, match="expected eval or dropout"):
         resolve(DOOR, "policy_decorator", "bet", overrides=["base_rollout=drop"])
+
+
+def test_alpha_from_the_demonstrations_action_scale(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["method.alpha_from_demos=true"])
+    assert engine.method.resolved()["alpha"] == pytest.approx(1.0)  # tiny_base's stats: unit action std
+    engine.close()
+    paper = engine_for(tmp_path / "p", "policy_decorator", [])
+    assert paper.method.resolved()["alpha"] == 0.3  # Door's paper value
+    paper.close()
