@@ -330,6 +330,9 @@ def test_a_sweep_killed_mid_way_finishes_on_rerun_with_no_run_lost_or_repeated(t
         time.sleep(0.02)
     os.killpg(proc.pid, 9)
     proc.wait()
+    while any(is_held(r) for r in runs):  # the killed `bench train` children exit (and drop their locks)
+        assert time.time() < deadline
+        time.sleep(0.01)
     finished = {r: (r / "DONE").stat().st_mtime for r in runs if (r / "DONE").exists()}
     assert 1 <= len(finished) < 3, "kill before the sweep ended"
     assert run_table(out).status.value_counts().get("killed", 0) >= 1  # the partial ones, seen as killed
