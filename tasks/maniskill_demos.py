@@ -221,6 +221,9 @@ def _worker_pool(workers: int, env_id: str, control_mode: str) -> Iterator[Proce
             process.terminate()
         for process in processes:
             process.join()
+        # Join the manager thread too: left running, it closes its wake-up pipe while the
+        # interpreter's exit hook writes to it (a traceback at exit on CPython 3.11).
+        pool.shutdown(wait=True)
 
 
 def _progress_bar(total: int, label: str, enabled: bool):
