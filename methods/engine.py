@@ -255,9 +255,10 @@ class Engine:
     def _update_round(self) -> None:
         start = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
+        actor = self.count.updates >= self.sac.critic_warmup
         for _ in range(self.sac.updates_per_round):
             batch = self.buffer.sample(self.sac.batch_size, self.generator)
-            for key, value in self.agent.update(batch, self.method, self.generator).items():
+            for key, value in self.agent.update(batch, self.method, self.generator, actor).items():
                 sums[key] = sums[key] + value if key in sums else value
         self.count.updates += self.sac.updates_per_round
         if not bool(torch.isfinite(sums["critic_loss"] + sums["actor_loss"])):  # one host sync per round

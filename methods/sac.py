@@ -44,6 +44,10 @@ class SACConfig:
         buffer_size: replay capacity in decisions; None keeps every transition of the run.
         entropy_backup: subtract beta log pi(a'|s') in the TD target (SAC; off for DDPG-style
             methods such as ROT and FISH).
+        entropy_lr: Adam learning rate of the entropy coefficient (None: critic_lr, as the official
+            code; a larger one lets a start at 1.0 settle within a CPU-sized run).
+        critic_warmup: updates of the critics alone before the actor's first update (0: the paper's;
+            a warm critic keeps the young actor from following an untrained Q).
     """
 
     gamma: float = 0.97
@@ -64,6 +68,8 @@ class SACConfig:
     log_std_max: float = 2.0
     buffer_size: int | None = None
     entropy_backup: bool = True
+    entropy_lr: float | None = None
+    critic_warmup: int = 0
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -79,6 +85,8 @@ class SACConfig:
             raise ValueError(f"log_std_min must be < log_std_max, got {self.log_std_min} >= {self.log_std_max}")
         if self.utd <= 0 or self.init_entropy_coef <= 0 or self.learning_starts < 0:
             raise ValueError("utd and init_entropy_coef must be > 0 and learning_starts >= 0")
+        if (self.entropy_lr is not None and self.entropy_lr <= 0) or self.critic_warmup < 0:
+            raise ValueError("entropy_lr must be > 0 and critic_warmup >= 0")
 
     @property
     def updates_per_round(self) -> int:
@@ -168,7 +176,8 @@ class SACAgent(nn.Module):
         self.to(device)
         self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=cfg.critic_lr)
+        entropy_lr = cfg.critic_lr if cfg.entropy_lr is None else cfg.entropy_lr
+        self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=entropy_lr)
 
     @property
     def entropy_coef(self) -> torch.Tensor:
@@ -178,9 +187,11 @@ class SACAgent(nn.Module):
         net = self.critic_target if target else self.critic
         return net(torch.cat([obs, action], -1), frozen=frozen)
 
-    def update(self, batch: dict[str, torch.Tensor], method, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def update(self, batch: dict[str, torch.Tensor], method, generator: torch.Generator,
+               actor: bool = True) -> dict[str, torch.Tensor]:
         """One SAC update on ``batch``; the method supplies inputs, the critic action map and
-        optional loss overrides. Returns detached loss tensors (no host sync)."""
+        optional loss overrides; ``actor`` False updates the critics only. Returns detached loss
+        tensors (no host sync)."""
         cfg = self.cfg
         beta = self.entropy_coef
         with torch.no_grad():
@@ -193,6 +204,19 @@ class SACAgent(nn.Module):
         critic_grad = self.critic.clip_member_grads(cfg.max_grad_norm)
         self.critic_optim.step()
 
+        if actor:
+            losses = self._actor_update(batch, method, generator, beta)
+        else:
+            zero = torch.zeros(())
+            losses = dict.fromkeys(("actor_loss", "entropy_loss", "log_prob", "actor_grad_norm"), zero)
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
+        return {"critic_loss": critic_loss.detach(), "entropy_coef": beta, "q_mean": q_data.detach().mean(),
+                "critic_grad_norm": critic_grad.max(), **losses}
+
+    def _actor_update(self, batch, method, generator, beta) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
         actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator)
         q_pi = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True).min(0).values
         actor_loss = method.actor_loss(self, batch, (beta * log_prob - q_pi).mean(), log_prob)
@@ -209,12 +233,8 @@ class SACAgent(nn.Module):
         else:
             entropy_loss = torch.zeros(())
 
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
-                "entropy_loss": entropy_loss.detach(), "entropy_coef": beta, "q_mean": q_data.detach().mean(),
-                "log_prob": log_prob.detach().mean(), "critic_grad_norm": critic_grad.max(),
-                "actor_grad_norm": actor_grad.detach()}
+        return {"actor_loss": actor_loss.detach(), "entropy_loss": entropy_loss.detach(),
+                "log_prob": log_prob.detach().mean(), "actor_grad_norm": actor_grad.detach()}
 
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
                    generator: torch.Generator) -> torch.Tensor:

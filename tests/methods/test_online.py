@@ -330,6 +330,8 @@ def test_the_readme_method_example_runs_with_its_ablation(tmp_path):
     code = section[section.index("```python\n") + 10:]
     plugin = tmp_path / "penalised_decorator.py"
     plugin.write_text(code[:code.index("```")])
+    example = (Path(__file__).parents[2] / "examples" / "penalised_decorator.py").read_text()
+    assert example.split("\n", 1)[1] == plugin.read_text().split("\n", 1)[1], "examples/ holds the README's code"
     listed = subprocess.run(_bench("config", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
                                    "--json"), capture_output=True, text=True)
     keys = {k["key"]: k for k in json.loads(listed.stdout)["keys"]}
@@ -383,3 +385,20 @@ def test_alpha_from_the_demonstrations_action_scale(tmp_path):
     paper = engine_for(tmp_path / "p", "policy_decorator", [])
     assert paper.method.resolved()["alpha"] == 0.3  # Door's paper value
     paper.close()
+
+
+def test_critic_warmup_holds_the_actor_for_its_updates(tmp_path):
+    """sac.critic_warmup=N: the first N updates step the critics only (logged actor loss 0; the
+    first log row comes after 52 updates), later ones the actor too."""
+    from bench.training import train_online
+
+    run = tmp_path / "run"
+    train_online(DOOR, "policy_decorator", "mlp", steps=1200, overrides=[*TINY, "sac.critic_warmup=60"], out=run,
+                 base_checkpoint=tiny_base(tmp_path), progress=False)
+    rows = [r for r in read_csv(run / "train.csv") if r["key"] in ("actor_loss", "critic_loss", "updates")]
+    by_step: dict[int, dict[str, float]] = {}
+    for r in rows:
+        by_step.setdefault(int(r["env_step"]), {})[r["key"]] = float(r["value"])
+    trained = [v for _, v in sorted(by_step.items()) if v.get("updates", 0) > 0 and "actor_loss" in v]
+    assert trained[0]["actor_loss"] == 0.0 and trained[0]["critic_loss"] > 0, trained[0]
+    assert trained[-1]["actor_loss"] != 0.0, trained[-1]

@@ -340,3 +340,19 @@ def test_frozen_ensemble_gives_the_same_values_and_no_weight_gradients():
     net(x).sum().backward()
     assert torch.allclose(x.grad, x_grad_frozen, atol=1e-6), "the input gradient is unchanged"
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+def test_entropy_lr_sets_the_coefficients_own_step():
+    """Adam's first step moves log(coef) by ~its learning rate: entropy_lr, not critic_lr."""
+    agent = _agent(init_entropy_coef=0.5, target_entropy=5.0, critic_lr=1e-4, entropy_lr=3e-2)
+    agent.update(_random_batch(), UpdateHooks(), torch.Generator().manual_seed(0))
+    assert agent.log_entropy_coef.item() - math.log(0.5) == pytest.approx(3e-2, rel=1e-3)
+
+
+def test_a_critic_only_update_leaves_actor_and_coefficient_alone():
+    agent = _agent(init_entropy_coef=0.5, target_entropy=5.0)
+    actor, critic = copy.deepcopy(agent.actor.state_dict()), copy.deepcopy(agent.critic.state_dict())
+    out = agent.update(_random_batch(), UpdateHooks(), torch.Generator().manual_seed(0), actor=False)
+    assert all(torch.equal(v, agent.actor.state_dict()[k]) for k, v in actor.items())
+    assert any(not torch.equal(v, agent.critic.state_dict()[k]) for k, v in critic.items())
+    assert agent.entropy_coef.item() == pytest.approx(0.5) and out["actor_loss"].item() == 0.0
