@@ -55,6 +55,12 @@ ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
     "alpha_H": [(f"alpha={a}-H={h}", (f"method.alpha={a}", f"method.H={h}")) for a in ALPHA_GRID for h in H_GRID],
     "actor_input": [(f"actor_input={v}", (f"method.actor_input={v}",)) for v in ACTOR_INPUTS],
     "critic_input": [(f"critic_input={v}", (f"method.critic_input={v}",)) for v in CRITIC_INPUTS],
+    # the reproduction study's hypotheses about the early collapse (results/collapse_study):
+    # unchanged, a critic warm-up before the actor learns, the paper's entropy start (1.0) with the
+    # official temperature lr and with one that lets it settle within a CPU-sized run
+    "collapse": [("", ()), ("critic_warmup=2500", ("sac.critic_warmup=2500",)),
+                 ("entropy=1.0", ("sac.init_entropy_coef=1.0",)),
+                 ("entropy=1.0-entropy_lr=0.003", ("sac.init_entropy_coef=1.0", "sac.entropy_lr=0.003"))],
 }
 
 
