@@ -57,10 +57,12 @@ ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
     "critic_input": [(f"critic_input={v}", (f"method.critic_input={v}",)) for v in CRITIC_INPUTS],
     # the reproduction study's hypotheses about the early collapse (results/collapse_study):
     # unchanged, a critic warm-up before the actor learns, the paper's entropy start (1.0) with the
-    # official temperature lr and with one that lets it settle within a CPU-sized run
+    # official temperature lr and with one that lets it settle within a CPU-sized run, a penalty
+    # on the residual's mean
     "collapse": [("", ()), ("critic_warmup=2500", ("sac.critic_warmup=2500",)),
                  ("entropy=1.0", ("sac.init_entropy_coef=1.0",)),
-                 ("entropy=1.0-entropy_lr=0.003", ("sac.init_entropy_coef=1.0", "sac.entropy_lr=0.003"))],
+                 ("entropy=1.0-entropy_lr=0.003", ("sac.init_entropy_coef=1.0", "sac.entropy_lr=0.003")),
+                 ("mean_penalty=10", ("method.mean_penalty=10",))],
 }
 
 
@@ -78,6 +80,9 @@ class DecoratorConfig:
     alpha_from_demos: with alpha None, set alpha to the mean over action dims of the demonstrations'
         per-dimension action std (from the base's checkpoint), the paper's rule of thumb ("close to the
         action scale observed in the demonstration dataset", section 5.3); off: the paper's table.
+    mean_penalty: weight of the mean squared deterministic residual (tanh of the actor's mean) added
+        to the actor loss (0: the paper). It keeps a rarely executed residual from drifting to its
+        bound before the critic has seen what it does (results/collapse_study).
     """
 
     alpha: float | None = None
@@ -88,12 +93,15 @@ class DecoratorConfig:
     progressive: bool = True
     bounded: bool = True
     alpha_from_demos: bool = False
+    mean_penalty: float = 0.0
 
     def __post_init__(self):
         if self.alpha is not None and self.alpha <= 0:
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
         if self.H is not None and self.H < 0:
             raise ValueError(f"H must be >= 0, got {self.H}")
+        if self.mean_penalty < 0:
+            raise ValueError(f"mean_penalty must be >= 0, got {self.mean_penalty}")
         if self.actor_input not in ACTOR_INPUTS:
             raise ValueError(f"actor_input must be one of {', '.join(ACTOR_INPUTS)}; got {self.actor_input!r}")
         if self.critic_input not in CRITIC_INPUTS:
@@ -179,6 +187,12 @@ class PolicyDecorator(ResidualMethod):
 
     def actor_input(self, obs, batch, next_state):
         return self._actor_in(obs, batch["base_next" if next_state else "base"])
+
+    def actor_loss(self, agent, batch, default, log_prob):
+        if not self.cfg.mean_penalty:
+            return default
+        mean = torch.tanh(agent.actor.mean(agent.actor.trunk(self.actor_input(batch["obs"], batch, next_state=False))))
+        return default + self.cfg.mean_penalty * mean.pow(2).mean()
 
     def critic_action(self, actor_out, batch, next_state):
         if not self.cfg.residual:

@@ -328,41 +328,42 @@ def test_the_readme_method_example_runs_with_its_ablation(tmp_path):
     readme = (Path(__file__).parents[2] / "README.md").read_text()
     section = readme[readme.index("### Adding a method"):]
     code = section[section.index("```python\n") + 10:]
-    plugin = tmp_path / "penalised_decorator.py"
+    plugin = tmp_path / "smooth_decorator.py"
     plugin.write_text(code[:code.index("```")])
-    example = (Path(__file__).parents[2] / "examples" / "penalised_decorator.py").read_text()
+    example = (Path(__file__).parents[2] / "examples" / "smooth_decorator.py").read_text()
     assert example.split("\n", 1)[1] == plugin.read_text().split("\n", 1)[1], "examples/ holds the README's code"
-    listed = subprocess.run(_bench("config", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
+    listed = subprocess.run(_bench("config", DOOR, "--method", "smooth_decorator", "--plugin", str(plugin),
                                    "--json"), capture_output=True, text=True)
     keys = {k["key"]: k for k in json.loads(listed.stdout)["keys"]}
-    assert keys["method.penalty"]["default"] == 1.0 and "mean squared" in keys["method.penalty"]["help"]
+    assert keys["method.smoothness"]["default"] == 1.0 and "from s to s'" in keys["method.smoothness"]["help"]
     assert "bound of the residual" in keys["method.alpha"]["help"]  # the parent's options and help too
-    bad = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
-                                "--set", "method.penalty=-1"), capture_output=True, text=True)
-    assert bad.returncode == 2 and "penalty must be >= 0" in bad.stderr
-    out = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--plugin", str(plugin),
+    bad = subprocess.run(_bench("train", DOOR, "--method", "smooth_decorator", "--plugin", str(plugin),
+                                "--set", "method.smoothness=-1"), capture_output=True, text=True)
+    assert bad.returncode == 2 and "smoothness must be >= 0" in bad.stderr
+    out = subprocess.run(_bench("train", DOOR, "--method", "smooth_decorator", "--plugin", str(plugin),
                                 "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--steps", "600",
-                                "--set", "method.penalty=1000", *[x for o in TINY for x in ("--set", o)],
+                                "--set", "method.smoothness=1000", *[x for o in TINY for x in ("--set", o)],
                                 "--out", str(tmp_path / "run"), "--json"), capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["plugins"][0]["path"] == str(plugin.resolve()) and len(info["plugins"][0]["sha256"]) == 64
-    penalised = float(read_csv(tmp_path / "run" / "eval.csv")[-1]["residual_abs"])
+    smoothed = [r["value"] for r in read_csv(tmp_path / "run" / "train.csv") if r["key"] == "actor_loss"]
     # without its --plugin, the run says which file it needs
-    again = subprocess.run(_bench("train", DOOR, "--method", "penalised_decorator", "--out", str(tmp_path / "run")),
+    again = subprocess.run(_bench("train", DOOR, "--method", "smooth_decorator", "--out", str(tmp_path / "run")),
                            capture_output=True, text=True)
     assert again.returncode == 2 and f"--plugin {plugin.resolve()}" in again.stderr
     from bench.sweep import expand
     from methods.method import load_plugin
 
     load_plugin(plugin)
-    specs, _ = expand("penalised_decorator", DOOR, 1, ablation="penalty", base="mlp")
-    assert [s.variant for s in specs] == ["mlp-penalty=0.1", "mlp-penalty=1.0", "mlp-penalty=10.0"]
+    specs, _ = expand("smooth_decorator", DOOR, 1, ablation="smoothness", base="mlp")
+    assert [s.variant for s in specs] == ["mlp-smoothness=0.1", "mlp-smoothness=1.0", "mlp-smoothness=10.0"]
     plain = subprocess.run(_bench("train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt",
                                   str(tiny_base(tmp_path)), "--steps", "600", *[x for o in TINY for x in ("--set", o)],
                                   "--out", str(tmp_path / "plain"), "--json"), capture_output=True, text=True)
     assert plain.returncode == 0
-    assert penalised < float(read_csv(tmp_path / "plain" / "eval.csv")[-1]["residual_abs"])  # the penalty bites
+    plain_loss = [r["value"] for r in read_csv(tmp_path / "plain" / "train.csv") if r["key"] == "actor_loss"]
+    assert smoothed and smoothed != plain_loss  # its actor loss is the one trained
 
 
 def test_the_base_can_act_with_dropout_on_as_the_official_code(tmp_path):
@@ -402,3 +403,19 @@ def test_critic_warmup_holds_the_actor_for_its_updates(tmp_path):
     trained = [v for _, v in sorted(by_step.items()) if v.get("updates", 0) > 0 and "actor_loss" in v]
     assert trained[0]["actor_loss"] == 0.0 and trained[0]["critic_loss"] > 0, trained[0]
     assert trained[-1]["actor_loss"] != 0.0, trained[-1]
+
+
+def test_mean_penalty_adds_the_squared_deterministic_residual_to_the_actor_loss(tmp_path):
+    engine = engine_for(tmp_path, "policy_decorator", ["method.mean_penalty=3", "engine.total_steps=400"])
+    engine.run()
+    batch, agent = engine.buffer.sample(16, torch.Generator().manual_seed(0)), engine.agent
+    default = torch.tensor(0.5)
+    with torch.no_grad():
+        mean = agent.actor(engine.method.actor_input(batch["obs"], batch, False), deterministic=True)[0]  # tanh'd
+        loss = engine.method.actor_loss(agent, batch, default, None)
+    assert float(mean.abs().max()) > 0
+    assert float(loss) - 0.5 == pytest.approx(3 * float(mean.pow(2).mean()), rel=1e-3)
+    engine.close()
+    plain = engine_for(tmp_path / "plain", "policy_decorator", ["engine.total_steps=400"])
+    assert plain.method.actor_loss(agent, batch, default, None) is default  # 0: the paper's loss
+    plain.close()
