@@ -380,10 +380,13 @@ def cmd_plot(args) -> int:
 
 def cmd_table(args) -> int:
     from bench.results import load_results
-    from bench.tables import render, summary
+    from bench.tables import curves, render, render_curves, summary
 
-    frame = summary(load_results(args.results), metric=args.metric, threshold=args.threshold)
-    print(render(frame, args.format, args.threshold), end="")
+    table = load_results(args.results)
+    if args.curves:
+        print(render_curves(curves(table, metric=args.metric), args.format), end="")
+    else:
+        print(render(summary(table, metric=args.metric, threshold=args.threshold), args.format, args.threshold), end="")
     return 0
 
 
@@ -528,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="markdown", choices=["markdown", "latex", "csv", "json"])
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
+    p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")

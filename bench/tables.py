@@ -1,5 +1,6 @@
 """Summary tables of a sweep: per task, method and variant, base -> final success, best, area
-under the curve and steps to reach a threshold; as markdown, LaTeX, CSV or JSON."""
+under the curve and steps to reach a threshold, or the seed-mean curve itself (``curves``); as
+markdown, LaTeX, CSV or JSON."""
 
 from __future__ import annotations
 
@@ -35,6 +36,38 @@ def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float 
     return pd.DataFrame(rows)
 
 
+def curves(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.DataFrame:
+    """One row per (task, method, variant): the seed count and the mean over seeds at each
+    evaluation step (columns ``env_step`` values)."""
+    aligned = align(table, metric, warn=warn)
+    grouped = aligned.groupby(level=["task", "method", "variant"])
+    frame = grouped.mean().round(3)
+    frame.insert(0, "seeds", grouped.size())
+    frame = frame.reset_index()
+    order = sorted(range(len(frame)), key=lambda i: (frame.task[i], frame.method[i], variant_order(frame.variant[i])))
+    return frame.iloc[order].reset_index(drop=True)
+
+
+def render_curves(frame: pd.DataFrame, fmt: str) -> str:
+    if fmt in ("json", "csv"):
+        frame = frame.rename(columns=str)
+        return json.dumps(frame.to_dict(orient="records"), indent=2) if fmt == "json" else frame.to_csv(index=False)
+    steps = [c for c in frame.columns if c not in ("task", "method", "variant", "seeds")]
+    pretty = frame[["task", "method", "variant", "seeds"]].rename(columns={"seeds": "n"})
+    in_k = all(int(step) % 1000 == 0 for step in steps)
+    for step in steps:
+        label = f"{int(step) // 1000}k" if in_k and step else str(step)
+        pretty[label] = frame[step].map(lambda v: "" if v != v else f"{v:.2f}")
+    return _markdown(pretty) if fmt == "markdown" else pretty.to_latex(index=False, escape=True)
+
+
+def _markdown(pretty: pd.DataFrame) -> str:
+    header = "| " + " | ".join(pretty.columns) + " |"
+    sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
+    lines = ["| " + " | ".join(str(v) for v in row) + " |" for row in pretty.itertuples(index=False)]
+    return "\n".join([header, sep, *lines]) + "\n"
+
+
 def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     if fmt == "json":
         return json.dumps(frame.to_dict(orient="records"), indent=2)
@@ -50,7 +83,4 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     })
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
-    header = "| " + " | ".join(pretty.columns) + " |"
-    sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
-    lines = ["| " + " | ".join(str(v) for v in row) + " |" for row in pretty.itertuples(index=False)]
-    return "\n".join([header, sep, *lines]) + "\n"
+    return _markdown(pretty)

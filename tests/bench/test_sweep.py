@@ -18,7 +18,7 @@ from bench.executors import LocalPool
 from bench.results import align, load_results, run_table
 from bench.rundir import inspect, is_held
 from bench.sweep import ablation_points, expand
-from bench.tables import render, summary
+from bench.tables import curves as curve_table, render, render_curves, summary
 from tasks.errors import BenchError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
@@ -126,6 +126,18 @@ def test_tables_contain_the_known_numbers(tmp_path):
     assert "\\pm" in render(frame, "latex")
     assert json.loads(render(frame, "json"))[0]["seeds"] == 3
     assert render(frame, "csv").splitlines()[0].startswith("task,method,variant,seeds")
+
+
+def test_curve_table_is_the_seed_mean_at_every_evaluation(tmp_path):
+    curves = _synthetic(tmp_path)
+    frame = curve_table(load_results(tmp_path))
+    row = frame[(frame.task == "maniskill/StackCube") & (frame.method == "policy_decorator")].iloc[0]
+    expected = np.mean([curves[("maniskill/StackCube", "policy_decorator", s)] for s in range(3)], axis=0)
+    assert row.seeds == 3 and [row[step] for step in (0, 100, 200, 300)] == pytest.approx(expected, abs=1e-3)
+    md = render_curves(frame, "markdown")
+    assert md.splitlines()[0] == "| task | method | variant | n | 0 | 100 | 200 | 300 |"
+    assert f"| 3 | 0.40 | 0.50 | 0.60 | {expected[-1]:.2f} |" in md and md.count("\n") == 2 + len(frame)
+    assert json.loads(render_curves(frame, "json"))[0]["300"] == pytest.approx(0.71)
 
 
 def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
