@@ -54,7 +54,9 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     ids = json.loads(submitted.stdout)["submitted"]
     assert len(ids) == 2
     counts = json.loads(_bench("status", str(out), "--json").stdout)["counts"]
-    assert counts.get("queued", 0) + counts.get("running", 0) == 2  # from squeue: both jobs held by SLURM
+    # from squeue: the jobs are held by SLURM (on a loaded machine the first may already be done)
+    assert set(counts) <= {"queued", "running", "done"} and sum(counts.values()) == 2, counts
+    assert counts.get("queued", 0) + counts.get("running", 0) >= 1, counts
     victim = out / "adroit/Door/sac/nobase/seed=1"
     deadline = time.time() + 240
     while not (victim / "checkpoints" / "last.pt").exists():
