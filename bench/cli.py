@@ -223,7 +223,7 @@ def cmd_run(args) -> int:
     demos = _task_paths(args.demos, "--demos", default="*")
     specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
                             ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
-                            plugins=args.plugin)
+                            plugins=args.plugin, variant=args.variant)
     out = Path(args.out)
     for task, reason in skipped:
         print(f"skipped {task}: {reason}", file=sys.stderr)
@@ -477,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="quick", choices=profiles)
     p.add_argument("--ablation", default=None, help="an ablation family a method declares: " + ", ".join(
         f"{family} ({', '.join(names)})" for family, names in sorted(ablations.items())))
+    p.add_argument("--variant", default=None, metavar="NAME",
+                   help="name what --set changes (runs go to BASE-NAME, beside the unchanged ones)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
     p.add_argument("--set", action="append", default=[], metavar="[METHOD:]KEY=VALUE",
                    help="override for every run (with METHOD: for that method's runs only)")

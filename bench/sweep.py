@@ -78,9 +78,12 @@ def declaring(family: str) -> list[str]:
 
 def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str = "quick",
            ablation: str | None = None, overrides: list[str] | None = None, steps: int | None = None,
-           demos: dict[str, str] | None = None,
-           plugins: list[str] | None = None) -> tuple[list[RunSpec], list[tuple[str, str]]]:
+           demos: dict[str, str] | None = None, plugins: list[str] | None = None,
+           variant: str | None = None) -> tuple[list[RunSpec], list[tuple[str, str]]]:
     """The sweep's run specs, and the (task, reason) pairs it skips as unavailable here.
+
+    ``variant`` names what the overrides change (``mean_penalty=10`` gives the variant
+    ``mlp-mean_penalty=10``), so changed runs sit beside the unchanged ones instead of clashing.
 
     ``demos`` maps task ids (or ``*`` for every task) to demonstration files for training bases.
     An override ``METHOD:key=value`` applies to that method's runs only (``policy_decorator:method.H=20000``).
@@ -92,6 +95,8 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         load_plugin(path)
     if seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {seeds}")
+    if variant is not None and (not variant or "/" in variant or variant.startswith(".")):
+        raise BenchError(f"--variant must be a non-empty name without '/', got {variant!r}")
     if methods == "all":
         method_names = [m.name for m in list_methods()]
     else:
@@ -115,10 +120,10 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
             run_base = base if uses_base else None
             points = ablation_points(name, ablation) if ablation else [("", ())]
             for suffix, extra in points:
-                variant = "-".join(p for p in (run_base or "nobase", suffix) if p)
+                name_of_variant = "-".join(p for p in (run_base or "nobase", variant, suffix) if p)
                 for seed in range(seeds):
                     specs.append(RunSpec(task=spec.id, method=name, seed=seed, base=run_base, profile=profile,
-                                         variant=variant, overrides=(*shared, *per_method.get(name, ()), *extra),
+                                         variant=name_of_variant, overrides=(*shared, *per_method.get(name, ()), *extra),
                                          steps=steps,
                                          demos=(demos or {}).get(spec.id, (demos or {}).get("*")),
                                          plugins=tuple(plugins or ())))

@@ -67,6 +67,17 @@ def test_ablation_grids():
         expand("jsr", "adroit/Door", 1)
 
 
+def test_a_named_variant_keeps_changed_runs_apart():
+    specs, _ = expand("policy_decorator", "adroit/Door", 2, base="mlp", overrides=["method.mean_penalty=10"],
+                      variant="mean_penalty=10")
+    assert [s.variant for s in specs] == ["mlp-mean_penalty=10"] * 2 and all("method.mean_penalty=10" in s.overrides for s in specs)
+    ablated, _ = expand("policy_decorator", "adroit/Door", 1, base="mlp", ablation="H", variant="x")
+    assert ablated[0].variant == "mlp-x-H=0"
+    for bad in ("", "a/b", ".."):
+        with pytest.raises(BenchError, match="--variant must be"):
+            expand("policy_decorator", "adroit/Door", 1, variant=bad)
+
+
 def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
     """The pool's bound, measured on real subprocesses that record when they run."""
     marks = tmp_path / "marks"
