@@ -53,10 +53,6 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     assert submitted.returncode == 0, submitted.stderr
     ids = json.loads(submitted.stdout)["submitted"]
     assert len(ids) == 2
-    counts = json.loads(_bench("status", str(out), "--json").stdout)["counts"]
-    # from squeue: the jobs are held by SLURM (on a loaded machine the first may already be done)
-    assert set(counts) <= {"queued", "running", "done"} and sum(counts.values()) == 2, counts
-    assert counts.get("queued", 0) + counts.get("running", 0) >= 1, counts
     victim = out / "adroit/Door/sac/nobase/seed=1"
     deadline = time.time() + 240
     while not (victim / "checkpoints" / "last.pt").exists():
@@ -65,6 +61,10 @@ def test_sweep_through_slurm_with_a_requeued_job(tmp_path):
     assert not (victim / "DONE").exists(), "finished before it could be requeued"
     requeue = subprocess.run(["scontrol", "requeue", ids[1]], capture_output=True, text=True)
     assert requeue.returncode == 0, requeue.stderr
+    # read from squeue: the requeued job is held by SLURM (the other may be done by now)
+    counts = json.loads(_bench("status", str(out), "--json").stdout)["counts"]
+    assert set(counts) <= {"queued", "running", "done"} and sum(counts.values()) == 2, counts
+    assert counts.get("queued", 0) + counts.get("running", 0) >= 1, counts
     time.sleep(2)  # a requeued job waits ~2 min before it is eligible again; let it start now
     subprocess.run(["scontrol", "update", f"jobid={ids[1]}", "StartTime=now"], capture_output=True)
     deadline = time.time() + 420
