@@ -107,8 +107,9 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False,
-               bbox_to_anchor=(0.5, -0.02 - 0.04 * math.ceil(len(labels) / 5)))
+    ncol = min(len(labels), 2 * cols + 1, 5)  # a legend no wider than the panels
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False,
+               bbox_to_anchor=(0.5, -0.02 - 0.06 * math.ceil(len(labels) / ncol) / rows))
     if title:
         fig.suptitle(title, fontsize=12)
     fig.tight_layout()
