@@ -419,3 +419,20 @@ def test_mean_penalty_adds_the_squared_deterministic_residual_to_the_actor_loss(
     plain = engine_for(tmp_path / "plain", "policy_decorator", ["engine.total_steps=400"])
     assert plain.method.actor_loss(agent, batch, default, None) is default  # 0: the paper's loss
     plain.close()
+
+
+def test_engine_threads_fix_the_initial_weights_whatever_the_process_started_with(tmp_path):
+    """engine.threads is applied before any network exists: MKL's QR (orthogonal init) gives other
+    floats with 2 threads than with 1, which made runs depend on the executor's thread share."""
+    wide = ["sac.hidden=[256,256,256]", "engine.threads=1"]
+    weights = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (2, 1):
+            torch.set_num_threads(threads)
+            engine = engine_for(tmp_path / str(threads), "policy_decorator", wide)
+            weights.append(torch.cat([p.detach().flatten() for p in engine.agent.actor.parameters()]))
+            engine.close()
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(weights[0], weights[1])
