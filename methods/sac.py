@@ -47,7 +47,7 @@ class SACConfig:
         entropy_lr: Adam learning rate of the entropy coefficient (None: critic_lr, as the official
             code; a larger one lets a start at 1.0 settle within a CPU-sized run).
         critic_warmup: updates of the critics alone before the actor's first update (0: the paper's;
-            a warm critic keeps the young actor from following an untrained Q).
+            on Pen it only delays the early collapse, results/collapse_study).
     """
 
     gamma: float = 0.97
