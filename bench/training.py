@@ -225,7 +225,8 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         if cls.uses_base:
             make_base, chunk, base_info = _base_factory(spec, config, base_checkpoint, demos, progress)
             config_dict["base_checkpoint"] = base_info["checkpoint"]
-        _apply_threads(config)  # before provenance, so run.json records the count the run uses
+        if config.engine.threads:  # as the engine will, so run.json records the count the run uses
+            torch.set_num_threads(config.engine.threads)
         rundir.write_json(run_dir / rundir.CONFIG, config_dict)  # the same config, up to an extension's budget
         info.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
         info.update(task=config.task, method=config.method_name, base=config.base, seed=seed, profile=profile,
@@ -330,7 +331,6 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
     from tasks.envs import make_vec_env
 
     spec, cls = get_task(config.task), get_method(config.method_name)
-    _apply_threads(config)
     torch.manual_seed(config.seed)
     ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
@@ -346,13 +346,6 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
         for env in {id(train_env): train_env, id(eval_env): eval_env}.values():
             env.close()
         raise
-
-
-def _apply_threads(config: RunConfig) -> None:
-    """engine.threads, set before any network exists: the orthogonal init's QR runs in MKL, whose
-    result depends on its thread count, so threads set later would change the initial weights."""
-    if config.engine.threads:
-        torch.set_num_threads(config.engine.threads)
 
 
 def _tensorboard(folder: Path | None):

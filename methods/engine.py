@@ -139,6 +139,8 @@ class Engine:
             raise ValueError("EngineConfig.total_steps must be resolved before the engine is built")
         self.cfg, self.sac, self.method, self.env, self.eval_env = cfg, sac, method, train_env, eval_env
         self.store, self.seed, self.progress, self.label, self.tb = store, seed, progress, label, tensorboard
+        if cfg.threads:  # before any network exists: MKL's QR in the orthogonal init depends on it
+            torch.set_num_threads(cfg.threads)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                               method.critic_action_dim) if method.learns else None
@@ -166,8 +168,6 @@ class Engine:
 
     # ---- the loop -------------------------------------------------------------------------------
     def run(self) -> dict:
-        if self.cfg.threads:
-            torch.set_num_threads(self.cfg.threads)
         resumed = self.resume()
         self._wall_start = time.perf_counter() - self._wall_before
         if not self.method.learns:

@@ -191,7 +191,7 @@ class PolicyDecorator(ResidualMethod):
     def actor_loss(self, agent, batch, default, log_prob):
         if not self.cfg.mean_penalty:
             return default
-        mean = torch.tanh(agent.actor.mean(agent.actor.trunk(self.actor_input(batch["obs"], batch, next_state=False))))
+        mean, _ = agent.actor(self.actor_input(batch["obs"], batch, next_state=False), deterministic=True)  # tanh'd
         return default + self.cfg.mean_penalty * mean.pow(2).mean()
 
     def critic_action(self, actor_out, batch, next_state):
