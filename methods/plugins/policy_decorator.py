@@ -62,7 +62,8 @@ ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
     "collapse": [("", ()), ("critic_warmup=2500", ("sac.critic_warmup=2500",)),
                  ("entropy=1.0", ("sac.init_entropy_coef=1.0",)),
                  ("entropy=1.0-entropy_lr=0.003", ("sac.init_entropy_coef=1.0", "sac.entropy_lr=0.003")),
-                 ("mean_penalty=10", ("method.mean_penalty=10",))],
+                 ("mean_penalty=10", ("method.mean_penalty=10",)),
+                 ("mean_penalty=10-fade", ("method.mean_penalty=10", "method.mean_penalty_fade=True"))],
 }
 
 
@@ -83,6 +84,9 @@ class DecoratorConfig:
     mean_penalty: weight of the mean squared deterministic residual (tanh of the actor's mean) added
         to the actor loss (0: the paper). It keeps a rarely executed residual from drifting to its
         bound before the critic has seen what it does (results/collapse_study).
+    mean_penalty_fade: scale the penalty by 1 - (the schedule's probability of executing the
+        residual), so it holds the residual near zero while it is rarely executed and is gone once
+        it always is (off: a constant weight).
     """
 
     alpha: float | None = None
@@ -94,6 +98,7 @@ class DecoratorConfig:
     bounded: bool = True
     alpha_from_demos: bool = False
     mean_penalty: float = 0.0
+    mean_penalty_fade: bool = False
 
     def __post_init__(self):
         if self.alpha is not None and self.alpha <= 0:
@@ -189,10 +194,11 @@ class PolicyDecorator(ResidualMethod):
         return self._actor_in(obs, batch["base_next" if next_state else "base"])
 
     def actor_loss(self, agent, batch, default, log_prob):
-        if not self.cfg.mean_penalty:
+        weight = self.cfg.mean_penalty * ((1.0 - self.eps) if self.cfg.mean_penalty_fade else 1.0)
+        if not weight:
             return default
         mean, _ = agent.actor(self.actor_input(batch["obs"], batch, next_state=False), deterministic=True)  # tanh'd
-        return default + self.cfg.mean_penalty * mean.pow(2).mean()
+        return default + weight * mean.pow(2).mean()
 
     def critic_action(self, actor_out, batch, next_state):
         if not self.cfg.residual:
