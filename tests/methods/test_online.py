@@ -416,6 +416,14 @@ def test_mean_penalty_adds_the_squared_deterministic_residual_to_the_actor_loss(
     assert float(mean.abs().max()) > 0
     assert float(loss) - 0.5 == pytest.approx(3 * float(mean.pow(2).mean()), rel=1e-3)
     engine.close()
+    fading = engine_for(tmp_path / "fade", "policy_decorator",
+                        ["method.mean_penalty=3", "method.mean_penalty_fade=True", "method.H=1000"])
+    for eps, weight in ((0.0, 3.0), (0.25, 2.25), (1.0, 0.0)):  # the weight follows 1 - the schedule
+        fading.method.eps = eps
+        with torch.no_grad():
+            loss = fading.method.actor_loss(agent, batch, default, None)
+        assert float(loss) - 0.5 == pytest.approx(weight * float(mean.pow(2).mean()), rel=1e-3, abs=1e-7)
+    fading.close()
     plain = engine_for(tmp_path / "plain", "policy_decorator", ["engine.total_steps=400"])
     assert plain.method.actor_loss(agent, batch, default, None) is default  # 0: the paper's loss
     plain.close()
