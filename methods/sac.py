@@ -48,6 +48,8 @@ class SACConfig:
             code; a larger one lets a start at 1.0 settle within a CPU-sized run).
         critic_warmup: updates of the critics alone before the actor's first update (0: the paper's;
             on Pen it only delays the early collapse, results/collapse_study).
+        critic_layer_norm: LayerNorm after each hidden layer of the critics (RLPD's critic; off: the
+            paper's plain MLP). It bounds how far Q extrapolates to actions the buffer lacks.
     """
 
     gamma: float = 0.97
@@ -70,6 +72,7 @@ class SACConfig:
     entropy_backup: bool = True
     entropy_lr: float | None = None
     critic_warmup: int = 0
+    critic_layer_norm: bool = False
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -93,11 +96,13 @@ class SACConfig:
         return max(1, round(self.training_freq * self.utd))
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
+def _mlp(sizes: list[int], layer_norm: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2:
+            if layer_norm:
+                layers.append(nn.LayerNorm(sizes[i + 1]))
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
 
@@ -135,9 +140,9 @@ class EnsembleMLP(nn.Module):
     """E independent MLPs on the same input: (B, in) -> (E, B). (A batched ``bmm`` version was
     no faster on CPU: the update costs the same 84 ms either way at batch 1024.)"""
 
-    def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...]):
+    def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...], layer_norm: bool = False):
         super().__init__()
-        self.members = nn.ModuleList(_mlp([in_dim, *hidden, 1]) for _ in range(ensemble))
+        self.members = nn.ModuleList(_mlp([in_dim, *hidden, 1], layer_norm) for _ in range(ensemble))
         for member in self.members:  # small last layer, as the official code
             nn.init.orthogonal_(member[-1].weight, gain=0.01)
             nn.init.zeros_(member[-1].bias)
@@ -150,7 +155,12 @@ class EnsembleMLP(nn.Module):
         for member in self.members:
             h = x
             for layer in member:
-                h = F.linear(h, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(h)
+                if isinstance(layer, nn.Linear):
+                    h = F.linear(h, layer.weight.detach(), layer.bias.detach())
+                elif isinstance(layer, nn.LayerNorm):
+                    h = F.layer_norm(h, layer.normalized_shape, layer.weight.detach(), layer.bias.detach(), layer.eps)
+                else:
+                    h = layer(h)
             outs.append(h.squeeze(-1))
         return torch.stack(outs)
 
@@ -167,8 +177,8 @@ class SACAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
-        self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden)
-        self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden)
+        self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
+        self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_entropy_coef = nn.Parameter(torch.tensor(math.log(cfg.init_entropy_coef)))
