@@ -322,12 +322,18 @@ def test_update_calls_the_hooks_for_data_target_and_actor():
 
 # ---- EnsembleMLP ------------------------------------------------------------------------------------
 
-def test_frozen_ensemble_gives_the_same_values_and_no_weight_gradients():
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_frozen_ensemble_gives_the_same_values_and_no_weight_gradients(layer_norm):
     torch.manual_seed(0)
-    net = EnsembleMLP(3, 4, (8, 8))
+    net = EnsembleMLP(3, 4, (8, 8), layer_norm=layer_norm)
+    norms = [m for m in net.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == (3 * 2 if layer_norm else 0)  # one per hidden layer of each member
     with torch.no_grad():
         for member in net.members:
             member[-1].weight.normal_()  # not the tiny init, so the outputs differ across members
+        for norm in norms:  # not the identity affine, so the frozen path must apply it
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.normal_()
     x = torch.randn(5, 4, requires_grad=True)
     frozen = net(x, frozen=True)
     assert frozen.shape == (3, 5)
