@@ -49,7 +49,8 @@ class SACConfig:
         critic_warmup: updates of the critics alone before the actor's first update (0: the paper's;
             on Pen it only delays the early collapse, results/collapse_study).
         critic_layer_norm: LayerNorm after each hidden layer of the critics (RLPD's critic; off: the
-            paper's plain MLP). It bounds how far Q extrapolates to actions the buffer lacks.
+            paper's plain MLP). It bounds how far Q extrapolates to actions the buffer lacks; on Pen
+            it halves and shortens Policy Decorator's early dip (results/collapse_study).
     """
 
     gamma: float = 0.97

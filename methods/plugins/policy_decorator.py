@@ -90,7 +90,8 @@ class DecoratorConfig:
         bound before the critic has seen what it does (results/collapse_study).
     mean_penalty_fade: scale the penalty by 1 - (the schedule's probability of executing the
         residual), so it holds the residual near zero while it is rarely executed and is gone once
-        it always is (off: a constant weight).
+        it always is (off: a constant weight). On Pen it only delays the collapse to when the weight
+        reaches zero (results/collapse_study).
     """
 
     alpha: float | None = None
