@@ -34,7 +34,7 @@ import torch
 
 from methods.evaluation import EvalResult, evaluate
 from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
-from methods.replay import ReplayBuffer
+from methods.replay import NStepReturns, ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
 CHECKPOINT_FORMAT = 2
@@ -149,8 +149,11 @@ class Engine:
         if method.learns:
             fields = {"obs": train_env.obs_dim, "next_obs": train_env.obs_dim, "actor_out": method.actor_out_dim,
                       "reward": 0, "terminated": 0, **method.extra_fields()}
+            if sac.n_step > 1:
+                fields["discount"] = 0
             capacity = sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
             self.buffer = ReplayBuffer(capacity, fields)
+        self.n_step = NStepReturns(sac.n_step, sac.gamma, train_env.num_envs) if method.learns and sac.n_step > 1 else None
         self.count = Counters(next_checkpoint=cfg.checkpoint_every, next_log=cfg.log_every)
         self.seconds = {"collect": 0.0, "update": 0.0, "eval": 0.0}
         self.base_seconds_offset = 0.0
@@ -181,8 +184,8 @@ class Engine:
                 c.next_eval = self._grid_after(c.next_eval)
             if c.env_steps >= total:
                 break
-            transition, episodes = self.collect()
-            self.buffer.add(transition)  # store
+            transition, next_keys, done, episodes = self.collect()
+            self.store_transition(transition, next_keys, done)
             self._record_episodes(episodes)
             self.update()
             if c.env_steps >= c.next_log:
@@ -200,8 +203,9 @@ class Engine:
         nxt = step + self.cfg.eval_every
         return self.cfg.total_steps if step < self.cfg.total_steps < nxt else nxt
 
-    def collect(self) -> tuple[dict[str, torch.Tensor], list]:
-        """One decision in every training env: (the transitions to store, finished episodes)."""
+    def collect(self) -> tuple[dict[str, torch.Tensor], tuple[str, ...], torch.Tensor, list]:
+        """One decision in every training env: (its transitions, which of their fields are at s',
+        which envs' episodes ended, the finished episodes)."""
         c, method, env = self.count, self.method, self.env
         start = time.perf_counter()
         warm = len(self.buffer) < self.sac.learning_starts
@@ -234,7 +238,14 @@ class Engine:
         self.seconds["collect"] += time.perf_counter() - start
         return ({"obs": obs0, "next_obs": final_obs, "actor_out": out.actor_out,
                  "reward": reward + self.cfg.reward_shift, "terminated": terminated.float(),
-                 **out.extras, **extras}, episodes)
+                 **out.extras, **extras}, ("next_obs", "terminated", *extras), done, episodes)
+
+    def store_transition(self, transition: dict, next_keys: tuple[str, ...], done: torch.Tensor) -> None:
+        """Into the buffer: as they are, or as n-step rows once complete (``sac.n_step``)."""
+        if self.n_step is not None:
+            transition = self.n_step.push(transition, next_keys, done)
+        if transition is not None:
+            self.buffer.add(transition)
 
     def _record_episodes(self, episodes: list) -> None:
         for ep in episodes:
@@ -275,6 +286,8 @@ class Engine:
         true s' and the base action there, which is what a truncation bootstraps from."""
         done = torch.ones(self.env.num_envs, dtype=torch.bool)
         final_obs = self.obs
+        if self.n_step is not None and (rows := self.n_step.flush()) is not None:
+            self.buffer.add(rows)  # the cut ends their episodes: shorter sums, bootstrapped
         for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
             env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))

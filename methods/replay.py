@@ -62,3 +62,57 @@ class ReplayBuffer:
         self.pos, self.size = len(keep) % self.capacity, len(keep)
         for name, t in data.items():
             self.data[name][:len(keep)] = t[keep].to(self.device)
+
+
+class NStepReturns:
+    """Turns each env's 1-step transitions into n-step ones before they are stored.
+
+    The row stored for decision t keeps its fields at s_t (obs, actor_out, the base action there)
+    and takes those at s' (``next_keys``: next_obs, terminated, the base action at s') from decision
+    t+m-1, with ``reward`` = sum_k gamma^k r_{t+k} and ``discount`` = gamma^m, m = n, or fewer where
+    the episode ended (terminated, truncated or cut) first. n = 1 gives the 1-step rows unchanged
+    (with ``discount`` = gamma).
+    """
+
+    def __init__(self, n: int, gamma: float, num_envs: int):
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.n, self.gamma = n, gamma
+        self.pending: list[list[dict[str, torch.Tensor]]] = [[] for _ in range(num_envs)]
+        self.next_keys: tuple[str, ...] = ()
+
+    def push(self, rows: dict[str, torch.Tensor], next_keys, done: torch.Tensor) -> dict[str, torch.Tensor] | None:
+        """Add one decision of every env (``done``: its episode ended there); returns the rows now
+        complete (None if none)."""
+        self.next_keys = tuple(next_keys)
+        ready = []
+        for i, queue in enumerate(self.pending):
+            queue.append({key: value[i] for key, value in rows.items()})
+            if len(queue) == self.n:
+                ready.append(self._emit(queue, next_keys))
+            if done[i]:
+                while queue:
+                    ready.append(self._emit(queue, next_keys))
+        return self._stack(ready)
+
+    def flush(self) -> dict[str, torch.Tensor] | None:
+        """Every env's episode ends here (a cut): emit all pending rows with their shorter sums."""
+        ready = []
+        for queue in self.pending:
+            while queue:
+                ready.append(self._emit(queue, self.next_keys))
+        return self._stack(ready)
+
+    def _emit(self, queue: list[dict], next_keys) -> dict[str, torch.Tensor]:
+        """The row of the oldest pending decision (removed from ``queue``)."""
+        row = dict(queue[0])
+        row["reward"] = sum(self.gamma ** k * q["reward"] for k, q in enumerate(queue))
+        row["discount"] = torch.tensor(self.gamma ** len(queue))
+        for key in next_keys:
+            row[key] = queue[-1][key]
+        queue.pop(0)
+        return row
+
+    @staticmethod
+    def _stack(rows: list[dict]) -> dict[str, torch.Tensor] | None:
+        return {key: torch.stack([r[key] for r in rows]) for key in rows[0]} if rows else None

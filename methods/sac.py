@@ -51,6 +51,8 @@ class SACConfig:
         critic_layer_norm: LayerNorm after each hidden layer of the critics (RLPD's critic; off: the
             paper's plain MLP). It bounds how far Q extrapolates to actions the buffer lacks; on Pen
             it halves and shortens Policy Decorator's early dip (results/collapse_study).
+        n_step: bootstrap after n decisions, with their discounted reward sum (1: the paper's
+            1-step target; ROT uses 3). Uncorrected for the policy that acted, as DrQ-v2 and ROT.
     """
 
     gamma: float = 0.97
@@ -74,13 +76,14 @@ class SACConfig:
     entropy_lr: float | None = None
     critic_warmup: int = 0
     critic_layer_norm: bool = False
+    n_step: int = 1
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("batch_size", "training_freq", "num_critics"):
+        for name in ("batch_size", "training_freq", "num_critics", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -250,9 +253,11 @@ class SACAgent(nn.Module):
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
                    generator: torch.Generator) -> torch.Tensor:
         """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')); one gamma per
-        decision, so per chunk for chunked bases (as the official code)."""
+        decision, so per chunk for chunked bases (as the official code). n-step rows carry their
+        own ``discount`` (gamma^m) and reward sum."""
         next_out, next_log_prob = self.actor(method.actor_input(batch["next_obs"], batch, next_state=True), generator)
         q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True).min(0).values
         if self.cfg.entropy_backup:
             q_next = q_next - beta * next_log_prob
-        return batch["reward"] + self.cfg.gamma * (1 - batch["terminated"]) * q_next
+        discount = batch["discount"] if "discount" in batch else self.cfg.gamma
+        return batch["reward"] + discount * (1 - batch["terminated"]) * q_next

@@ -59,7 +59,7 @@ ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
     # unchanged, a critic warm-up before the actor learns, the paper's entropy start (1.0) with the
     # official temperature lr and with one that lets it settle within a CPU-sized run, a penalty
     # on the residual's mean (constant, or fading with the schedule), a LayerNorm critic, a TD target
-    # without the entropy term, and both (RLPD's critic on sparse tasks)
+    # without the entropy term, both (RLPD's critic on sparse tasks), 3-step returns
     "collapse": [("", ()), ("critic_warmup=2500", ("sac.critic_warmup=2500",)),
                  ("entropy=1.0", ("sac.init_entropy_coef=1.0",)),
                  ("entropy=1.0-entropy_lr=0.003", ("sac.init_entropy_coef=1.0", "sac.entropy_lr=0.003")),
@@ -67,7 +67,8 @@ ABLATIONS = {  # the paper's ablation families, as (variant suffix, overrides)
                  ("mean_penalty=10-fade", ("method.mean_penalty=10", "method.mean_penalty_fade=True")),
                  ("critic_layer_norm", ("sac.critic_layer_norm=True",)),
                  ("entropy_backup=0", ("sac.entropy_backup=False",)),
-                 ("critic_layer_norm-entropy_backup=0", ("sac.critic_layer_norm=True", "sac.entropy_backup=False"))],
+                 ("critic_layer_norm-entropy_backup=0", ("sac.critic_layer_norm=True", "sac.entropy_backup=False")),
+                 ("n_step=3", ("sac.n_step=3",))],
 }
 
 

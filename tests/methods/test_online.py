@@ -135,8 +135,8 @@ def test_evaluation_is_deterministic_for_a_seed(tmp_path):
     engine = engine_for(tmp_path, "policy_decorator", ["method.H=0"])
     engine.obs = engine.env.reset()
     for _ in range(300):
-        transition, _ = engine.collect()
-        engine.buffer.add(transition)
+        transition, next_keys, done, _ = engine.collect()
+        engine.store_transition(transition, next_keys, done)
         engine.update()
     first, second = engine.evaluate(EVAL, 3), engine.evaluate(EVAL, 3)
     assert [e.as_dict() for e in first.episodes] == [e.as_dict() for e in second.episodes]
@@ -444,3 +444,29 @@ def test_engine_threads_fix_the_initial_weights_whatever_the_process_started_wit
     finally:
         torch.set_num_threads(before)
     assert torch.equal(weights[0], weights[1])
+
+
+def test_n_step_returns_fill_the_buffer_and_resume_exactly(tmp_path):
+    """sac.n_step=3: every stored row carries gamma^m for m <= 3 decisions, and a run extended from
+    its final checkpoint at 800 steps ends where an uninterrupted one does (nothing is pending at a
+    cut)."""
+    opts = ["sac.n_step=3", "method.H=0"]
+    whole = engine_for(tmp_path / "whole", "policy_decorator", opts, steps=1200)
+    whole.run()
+    weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
+    gamma = whole.sac.gamma
+    discount = whole.buffer.data["discount"][:len(whole.buffer)]
+    powers = torch.tensor([gamma, gamma ** 2, gamma ** 3])
+    assert torch.isclose(discount[:, None], powers).any(1).all()
+    assert (torch.isclose(discount, powers[2])).float().mean() > 0.5  # most rows span 3 decisions
+    assert len(whole.buffer) == whole.count.decisions  # every decision stored exactly once
+    whole.close()
+    part = engine_for(tmp_path / "part", "policy_decorator", opts, steps=800)
+    part.run()
+    part.close()
+    resumed = engine_for(tmp_path / "part", "policy_decorator", opts, steps=1200)
+    resumed.run()
+    resumed.close()
+    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    (evals, train), (whole_evals, whole_train) = _comparable(tmp_path / "part" / "run"), _comparable(tmp_path / "whole" / "run")
+    assert [r for r in evals if r["env_step"] != "800"] == whole_evals and train == whole_train  # 800: the first budget's end

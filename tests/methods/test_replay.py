@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from methods.replay import ReplayBuffer
+from methods.replay import NStepReturns, ReplayBuffer
 
 FIELDS = {"obs": 2, "next_obs": 2, "actor_out": 1, "reward": 0, "terminated": 0}
 
@@ -124,3 +124,41 @@ def test_loading_into_another_capacity_keeps_the_newest_rows_in_order():
     assert len(smaller) == 3 and sorted(smaller.data["reward"].tolist()) == [5, 6, 7]
     smaller.add({"obs": torch.tensor([[8.0]]), "reward": torch.tensor([8.0])})
     assert sorted(smaller.data["reward"].tolist()) == [6, 7, 8]  # the oldest (5) went first
+
+
+def test_n_step_rows_sum_discounted_rewards_and_bootstrap_from_the_last_state():
+    """Two envs, n = 3, gamma 0.5: env 0 runs on, env 1's episode ends at its second decision."""
+    acc = NStepReturns(3, 0.5, num_envs=2)
+    keys = ("next_obs", "terminated", "base_next")
+
+    def decision(t, done1=False):
+        f = torch.tensor([10.0 * t, 10.0 * t + 1])  # env 0, env 1
+        return {"obs": f, "actor_out": f + 0.1, "base": f + 0.2, "reward": torch.tensor([t + 1.0, -(t + 1.0)]),
+                "next_obs": f + 10, "base_next": f + 10.2, "terminated": torch.tensor([0.0, float(done1)])}
+
+    assert acc.push(decision(0), keys, torch.tensor([False, False])) is None  # nothing complete yet
+    out = acc.push(decision(1, done1=True), keys, torch.tensor([False, True]))
+    # env 1 ended: its two pending rows, sums of 2 and 1 decisions, bootstrap from its last s'
+    assert torch.equal(out["obs"], torch.tensor([1.0, 11.0]))
+    assert torch.equal(out["reward"], torch.tensor([-1 - 0.5 * 2, -2.0]))
+    assert torch.equal(out["discount"], torch.tensor([0.25, 0.5]))
+    assert torch.equal(out["next_obs"], torch.tensor([21.0, 21.0])) and torch.equal(out["terminated"], torch.ones(2))
+    assert torch.equal(out["base_next"], torch.tensor([21.2, 21.2])) and torch.equal(out["base"], torch.tensor([1.2, 11.2]))
+    out = acc.push(decision(2), keys, torch.tensor([False, False]))
+    # env 0's first row is complete: 1 + 0.5 * 2 + 0.25 * 3, s' after decision 2, its own s, actor_out and base
+    assert torch.equal(out["obs"], torch.tensor([0.0])) and torch.equal(out["actor_out"], torch.tensor([0.1]))
+    assert torch.equal(out["reward"], torch.tensor([2.75])) and torch.equal(out["discount"], torch.tensor([0.125]))
+    assert torch.equal(out["next_obs"], torch.tensor([30.0])) and torch.equal(out["base"], torch.tensor([0.2]))
+    out = acc.flush()  # a cut: env 0's decisions 1, 2 and env 1's new decision 2, not terminated
+    assert torch.equal(out["obs"], torch.tensor([10.0, 20.0, 21.0]))
+    assert torch.equal(out["reward"], torch.tensor([2 + 0.5 * 3, 3.0, -3.0]))
+    assert torch.equal(out["discount"], torch.tensor([0.25, 0.5, 0.5]))
+    assert torch.equal(out["next_obs"], torch.tensor([30.0, 30.0, 31.0])) and not out["terminated"].any()
+    assert acc.flush() is None
+
+
+def test_one_step_returns_leave_rows_as_they_are():
+    acc = NStepReturns(1, 0.9, num_envs=2)
+    r = rows([3, 4])
+    out = acc.push(r, ("next_obs", "terminated"), torch.tensor([False, True]))
+    assert all(torch.equal(out[k], r[k]) for k in r) and torch.allclose(out["discount"], torch.full((2,), 0.9))

@@ -178,6 +178,11 @@ def test_sac_target_by_hand_without_entropy():
     assert expected == pytest.approx([1.180299, -0.5, 3.458046, -3.874363], abs=1e-6)
     assert y[1].item() == -0.5
     assert hooks.calls == [("actor_input", True), ("critic_action", True)]
+    # n-step rows bootstrap with their own discount (gamma^m) instead of gamma
+    discount = torch.tensor([0.81, 0.9, 0.729, 0.9])
+    y_n = agent.sac_target({**batch, "discount": discount}, hooks, torch.tensor(0.7), torch.Generator().manual_seed(0))
+    bootstrap = (torch.tensor(expected) - batch["reward"]) / 0.9
+    assert y_n.tolist() == pytest.approx((batch["reward"] + discount * bootstrap).tolist(), abs=1e-5)
 
 
 def test_sac_target_subtracts_the_entropy_term_of_the_same_sample():
