@@ -21,6 +21,7 @@ the damage instead of reading it as data.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import io
@@ -200,6 +201,11 @@ class RunLock:
 
     def release(self) -> None:
         if self._file is not None:
+            run_dir = self.path.parent
+            if [p.name for p in run_dir.iterdir()] == [LOCK]:  # nothing was written (a run that failed
+                self.path.unlink(missing_ok=True)              # before starting): leave no directory
+                with contextlib.suppress(OSError):
+                    run_dir.rmdir()
             self._file.close()  # closing drops the flock
             self._file = None
 

@@ -95,6 +95,21 @@ def test_one_writer_per_run_directory(tmp_path):
     assert rundir.holder(run_dir) is None
     with rundir.RunLock(run_dir):
         assert rundir.is_held(run_dir)
+        (run_dir / "eval.csv").write_text("env_step\n")
+    assert sorted(p.name for p in run_dir.iterdir()) == sorted([rundir.LOCK, "eval.csv"])  # kept
+
+
+def test_a_run_that_fails_before_writing_leaves_no_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    with rundir.RunLock(run_dir):
+        assert (run_dir / rundir.LOCK).exists()
+    assert not run_dir.exists()
+    # the CLI: dropout asked of an MLP base fails after the lock was taken
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "train", DOOR, "--method", "policy_decorator",
+                          "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--set", "base_rollout=dropout",
+                          "--out", str(run_dir)], capture_output=True, text=True)
+    assert out.returncode == 2 and "dropout" in out.stderr and "Traceback" not in out.stderr
+    assert not run_dir.exists()
 
 
 def _train(tmp_path, out, steps=1200, **kwargs):
