@@ -63,9 +63,9 @@ class BaseRunFiles:
     def __init__(self, run_dir: Path):
         self.run_dir = Path(run_dir)
 
-    def save_checkpoint(self, step: int, model, stats, task_id: str, metrics: dict) -> str:
+    def save_checkpoint(self, step: int, model, stats, task_id: str, metrics: dict, rollout_mode: str = "eval") -> str:
         path = save_checkpoint(self.run_dir / "checkpoints" / f"step{step}.pt", model, stats, task_id,
-                               extra={"step": step, **metrics})
+                               extra={"step": step, **metrics}, rollout_mode=rollout_mode)
         return path.name
 
     def set_best(self, name: str) -> None:
@@ -86,7 +86,10 @@ def dataset_fingerprint(dataset: DemoDataset) -> str:
 
 
 def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
-    payload = json.dumps({"task": spec.id, "data": fingerprint, "config": to_dict(config)}, sort_keys=True)
+    config_dict = to_dict(config)
+    if config_dict["eval"]["rollout_mode"] == "eval":  # the default keeps the keys of bases trained before the option
+        del config_dict["eval"]["rollout_mode"]
+    payload = json.dumps({"task": spec.id, "data": fingerprint, "config": config_dict}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 

@@ -19,7 +19,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from methods.base.frozen import FrozenPolicy, Normalizer
+from methods.base.frozen import FrozenPolicy, Normalizer, check_rollout_mode
 from methods.base.models import BaseModel, WindowSpec, get_arch
 from methods.config import apply_overrides
 from methods.evaluation import evaluate
@@ -62,6 +62,9 @@ class EvalConfig:
     final_episodes: episodes of the final evaluation of the best checkpoint (fresh seeds).
     envs: parallel evaluation envs.
     model_split: objects the evaluation uses (the demos' "source" objects: no leak to targets).
+    rollout_mode: how the base acts in these evaluations, which select its checkpoint, and the mode
+        its checkpoints record as preferred (online runs and the probe use it unless told otherwise):
+        ``eval`` or ``dropout`` (BeT with dropout kept on, as the official code runs it).
     """
 
     every: int = 500
@@ -69,6 +72,7 @@ class EvalConfig:
     final_episodes: int = 100
     envs: int = 10
     model_split: str = "source"
+    rollout_mode: str = "eval"
 
 
 @dataclass
@@ -123,6 +127,8 @@ def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str]
         raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
     if config.eval.model_split not in ("source", "target", "all"):
         raise unknown_choice("eval.model_split", config.eval.model_split, ["source", "target", "all"])
+    model_cls, _ = get_arch(arch)
+    check_rollout_mode(model_cls(spec.obs_dim, spec.act_dim, config.model), config.eval.rollout_mode)
     return config
 
 
@@ -164,7 +170,8 @@ def _lr_lambda(optim: OptimConfig):
 class TrainSink(Protocol):
     """Where ``fit`` puts its checkpoints and logs."""
 
-    def save_checkpoint(self, step: int, model: BaseModel, stats, task_id: str, metrics: dict) -> str: ...
+    def save_checkpoint(self, step: int, model: BaseModel, stats, task_id: str, metrics: dict,
+                        rollout_mode: str = "eval") -> str: ...
     def set_best(self, name: str) -> None: ...
     def write_logs(self, log_rows: list[dict], evals: list[dict]) -> None: ...
 
@@ -184,6 +191,7 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
     ema = copy.deepcopy(model).requires_grad_(False) if o.ema_decay > 0 else None
     eval_env = make_vec_env(spec, config.eval.envs, seed=config.seed, model_split=config.eval.model_split)
     evals, log_rows, best, best_model = [], [], (-1.0, 0), None
+    mode = config.eval.rollout_mode
     start, losses = time.time(), []
     bar = _bar(o.steps, f"{config.arch} {spec.id}", progress)
     try:
@@ -210,8 +218,8 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
                 sink.write_logs(log_rows, evals)
             if step % config.eval.every == 0 or step == o.steps:
                 policy_model = ema if ema is not None else model
-                metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed)
-                name = sink.save_checkpoint(step, policy_model, dataset.stats, spec.id, metrics)
+                metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed, mode)
+                name = sink.save_checkpoint(step, policy_model, dataset.stats, spec.id, metrics, mode)
                 evals.append({"step": step, "wall_time": round(time.time() - start, 2),
                               "checkpoint": name, **metrics})
                 if metrics["success_once"] > best[0]:  # strict: the first maximum is kept
@@ -225,7 +233,7 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
             bar.update(1)
         bar.close()
         train_time = time.time() - start
-        final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1)
+        final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1, mode)
     finally:
         eval_env.close()
     return {"best_eval_success": best[0], "best_step": best[1], "final_success": final["success_once"],
@@ -243,8 +251,8 @@ def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
         e.copy_(b)
 
 
-def _evaluate(model: BaseModel, dataset: DemoDataset, env, episodes: int, seed: int) -> dict:
-    policy = FrozenPolicy(copy.deepcopy(model), dataset.stats, env.num_envs, seed=seed)
+def _evaluate(model: BaseModel, dataset: DemoDataset, env, episodes: int, seed: int, mode: str = "eval") -> dict:
+    policy = FrozenPolicy(copy.deepcopy(model), dataset.stats, env.num_envs, seed=seed, rollout_mode=mode)
     return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
 
 

@@ -5,9 +5,11 @@ from pathlib import Path
 
 import pytest
 
-from bench.bases import checkpoint_near
+from bench.bases import checkpoint_near, run_key
 from bench.cli import main
 from methods.base.frozen import load_frozen_policy
+from methods.base.train import resolve_config
+from tasks.registry import get_task
 from tests.conftest import write_flat_npz
 
 TINY = ["--set", "optim.steps=20", "--set", "eval.every=10", "--set", "eval.episodes=2",
@@ -50,6 +52,27 @@ def test_train_base_writes_a_selected_checkpoint_and_is_cached(capsys, door_file
         lowest["step"], lowest["success_once"])
     assert weak["checkpoint"] == str(Path(first["run_dir"]) / "checkpoints" / lowest["checkpoint"])
     assert load_frozen_policy(weak["checkpoint"], num_envs=1, task_id="adroit/Door").chunk_len == 1
+
+
+def test_a_bet_selected_with_dropout_on_records_the_mode_its_checkpoints_prefer(capsys, door_file):
+    bet = ["--arch", "bet", "--set", "model.layers=1", "--set", "model.context=3"]
+    dropout = train(capsys, door_file, *bet, "--set", "eval.rollout_mode=dropout")
+    plain = train(capsys, door_file, *bet)
+    assert dropout["run_dir"] != plain["run_dir"]
+    chosen = load_frozen_policy(dropout["checkpoint"], num_envs=2, task_id="adroit/Door")
+    assert chosen.rollout_mode == "dropout" and chosen.stochastic  # online runs and the probe act so by default
+    assert load_frozen_policy(plain["checkpoint"], num_envs=2, task_id="adroit/Door").rollout_mode == "eval"
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "eval.rollout_mode=dropout"]) == 2  # an MLP has no dropout: one line, no training
+    assert "needs a base with dropout" in capsys.readouterr().err
+
+
+def test_the_rollout_mode_option_keeps_the_cache_keys_of_earlier_bases():
+    spec = get_task("adroit/Door")
+    # keys computed by the code before eval.rollout_mode existed
+    assert run_key(spec, resolve_config("bet", spec, "quick", [], 0), "0" * 16) == "729271666d19"
+    assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20"], 0), "0" * 16) == "5c01315dfabd"
+    assert run_key(spec, resolve_config("bet", spec, "quick", ["eval.rollout_mode=dropout"], 0), "0" * 16) != "729271666d19"
 
 
 def test_checkpoint_near_takes_the_closest_success_and_the_earliest_on_a_tie(tmp_path):
