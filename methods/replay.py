@@ -78,8 +78,9 @@ class NStepReturns:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         self.n, self.gamma = n, gamma
+        self.discounts = [torch.tensor(gamma ** m) for m in range(n + 1)]  # gamma^m, made once
         self.pending: list[list[dict[str, torch.Tensor]]] = [[] for _ in range(num_envs)]
-        self.next_keys: tuple[str, ...] = ()
+        self.next_keys: tuple[str, ...] = ()  # the fields at s', as the last push named them (for flush)
 
     def push(self, rows: dict[str, torch.Tensor], next_keys, done: torch.Tensor) -> dict[str, torch.Tensor] | None:
         """Add one decision of every env (``done``: its episode ended there); returns the rows now
@@ -89,10 +90,10 @@ class NStepReturns:
         for i, queue in enumerate(self.pending):
             queue.append({key: value[i] for key, value in rows.items()})
             if len(queue) == self.n:
-                ready.append(self._emit(queue, next_keys))
+                ready.append(self._emit(queue))
             if done[i]:
                 while queue:
-                    ready.append(self._emit(queue, next_keys))
+                    ready.append(self._emit(queue))
         return self._stack(ready)
 
     def flush(self) -> dict[str, torch.Tensor] | None:
@@ -100,15 +101,15 @@ class NStepReturns:
         ready = []
         for queue in self.pending:
             while queue:
-                ready.append(self._emit(queue, self.next_keys))
+                ready.append(self._emit(queue))
         return self._stack(ready)
 
-    def _emit(self, queue: list[dict], next_keys) -> dict[str, torch.Tensor]:
+    def _emit(self, queue: list[dict]) -> dict[str, torch.Tensor]:
         """The row of the oldest pending decision (removed from ``queue``)."""
         row = dict(queue[0])
         row["reward"] = sum(self.gamma ** k * q["reward"] for k, q in enumerate(queue))
-        row["discount"] = torch.tensor(self.gamma ** len(queue))
-        for key in next_keys:
+        row["discount"] = self.discounts[len(queue)]
+        for key in self.next_keys:
             row[key] = queue[-1][key]
         queue.pop(0)
         return row

@@ -127,8 +127,9 @@ def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str]
         raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
     if config.eval.model_split not in ("source", "target", "all"):
         raise unknown_choice("eval.model_split", config.eval.model_split, ["source", "target", "all"])
-    model_cls, _ = get_arch(arch)
-    check_rollout_mode(model_cls(spec.obs_dim, spec.act_dim, config.model), config.eval.rollout_mode)
+    if config.eval.rollout_mode != "eval":  # needs a network with dropout: built only to check that
+        model_cls, _ = get_arch(arch)
+        check_rollout_mode(model_cls(spec.obs_dim, spec.act_dim, config.model), config.eval.rollout_mode)
     return config
 
 
