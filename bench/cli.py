@@ -94,64 +94,21 @@ def cmd_demos(args) -> int:
 
 
 def cmd_quickstart(args) -> int:
-    """The README's default job: what exists of the pipeline, small and fast."""
-    from tasks.demos import obtain
-    from tasks.envs import make_vec_env
-
-    print("== tasks ==")
-    cmd_list(argparse.Namespace(what="tasks", json=False))
-    print(f"\n== {args.num} motion-planning demos for maniskill/StackCube ==")
-    result = obtain("maniskill/StackCube", num=args.num, workers=args.workers)
-    print(f"{result.dataset.num_episodes} demos, success {result.dataset.success_rate:.0%}: {result.path}")
-    print("\n== replaying the first demo open-loop in a fresh env ==")
-    episode = result.dataset.episodes[0]
-    with make_vec_env("maniskill/StackCube", num_envs=1, seed=0) as env:
-        env.reset_envs([0], [episode.seed])
-        success = False
-        for action in episode.actions:
-            step = env.step(action[None])
-            success |= bool(step.success[0])
-            if step.done[0]:
-                break
-    print(f"replay of seed {episode.seed}: {'success' if success else 'FAILED'}")
-    if not success:
-        return 1
-    print("\n== a tiny Behavior Transformer on those demos (a pipeline check, not a good policy: "
-          "`bench train-base` trains real ones) ==")
-    from bench.bases import obtain_base
-
-    trained, _ = obtain_base("maniskill/StackCube", "bet", "quick", QUICKSTART_BASE, num_demos=args.num)
-    print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
-          f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
-    print("\n== a small sweep: Policy Decorator, Residual RL and the base alone refining it online, "
-          "2 seeds x 1500 env steps (`bench run` runs real ones) ==")
-    import os
+    """The README's default job (``bench/quickstart.py``)."""
     from pathlib import Path
 
-    from bench.executors import LocalPool
-    from bench.plots import make_figures
-    from bench.results import load_results
-    from bench.sweep import expand
-    from bench.tables import render, summary
+    from bench import quickstart
 
-    out = Path("results/quickstart")
-    specs, _ = expand("policy_decorator,residual_rl,base", "maniskill/StackCube", 2, steps=1500,
-                      overrides=QUICKSTART_ONLINE)
-    ckpt = {("maniskill/StackCube", "bet"): str(trained.checkpoint)}
-    outcomes = LocalPool(max(1, min(4, os.cpu_count() or 1))).run(specs, out, ckpt)
-    if any(o.status != "done" for o in outcomes):
-        return 1
-    table = load_results(out)
-    print(render(summary(table), "markdown"), end="")
-    figures = make_figures(table, out / "figures", cache_dir=out / ".cache", reps=500)
-    print("figures: " + ", ".join(str(p) for p in figures if p.suffix == ".png"))
-    return 0
+    def list_tasks():
+        cmd_list(argparse.Namespace(what="tasks", json=False))
 
-
-QUICKSTART_ONLINE = ["sac.learning_starts=500", "sac.batch_size=128", "engine.eval_every=750",
-                     "engine.eval_episodes=4", "engine.checkpoint_every=750", "engine.log_every=250"]
-QUICKSTART_BASE = ["optim.steps=300", "optim.batch_size=64", "eval.every=300", "eval.episodes=10",
-                   "eval.final_episodes=10"]
+    if args.pipeline:
+        return quickstart.run_pipeline_check(args.num, args.workers, Path(args.out or "results/quickstart_pipeline"),
+                                             list_tasks)
+    if args.seeds < 1 or args.steps < 1:
+        raise BenchError(f"--seeds and --steps must be >= 1, got {args.seeds} and {args.steps}")
+    return quickstart.run_quickstart(args.demos, args.seeds, args.steps, Path(args.out or "results/quickstart"),
+                                     list_tasks)
 
 
 def cmd_train_base(args) -> int:
@@ -536,9 +493,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
     p.set_defaults(func=cmd_table)
 
-    p = sub.add_parser("quickstart", help="a small, fast end-to-end run of what exists")
-    p.add_argument("--num", type=int, default=10, help="StackCube demos to generate (default 10)")
-    p.add_argument("--workers", type=int, default=None)
+    p = sub.add_parser("quickstart", help="the default job: a Pen base trained, then improved by Policy Decorator")
+    p.add_argument("--demos", default=None, help="a local Pen demonstration file instead of the Minari download")
+    p.add_argument("--seeds", type=int, default=2, help="online seeds, run in parallel (default 2)")
+    p.add_argument("--steps", type=int, default=40_000, help="env steps per online run (default 40000)")
+    p.add_argument("--out", default=None, help="sweep directory (default results/quickstart)")
+    p.add_argument("--pipeline", action="store_true",
+                   help="the ManiSkill pipeline check instead: StackCube demos, replay, a tiny BeT and sweep")
+    p.add_argument("--num", type=int, default=10, help="--pipeline: StackCube demos to generate (default 10)")
+    p.add_argument("--workers", type=int, default=None, help="--pipeline: demo generation processes")
     p.set_defaults(func=cmd_quickstart)
     return parser
 

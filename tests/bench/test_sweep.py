@@ -370,3 +370,21 @@ def test_a_sweep_killed_mid_way_finishes_on_rerun_with_no_run_lost_or_repeated(t
         assert json.loads((run / "run.json").read_text())["resumes"] == 0
     assert json.loads(subprocess.run([sys.executable, "-m", "bench.cli", "status", str(out), "--json"],
                                      capture_output=True, text=True).stdout)["counts"] == {"done": 3}
+
+
+def test_a_sweep_asked_for_more_steps_extends_its_done_runs(tmp_path):
+    """`bench run --steps` larger than a finished sweep's runs extends them from their last
+    checkpoint (as `bench train` does) instead of reporting them done."""
+    tiny = ["sac.hidden=[32,32]", "sac.batch_size=32", "sac.learning_starts=100", "sac.training_freq=16",
+            "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=300",
+            "engine.checkpoint_every=300", "engine.log_every=300"]
+    out = tmp_path / "sweep"
+    run = out / "adroit/Pen/sac/nobase/seed=0"
+    for steps, grid in ((300, [0, 300]), (600, [0, 300, 600])):
+        specs, _ = expand("sac", "adroit/Pen", 1, steps=steps, overrides=tiny)
+        assert [o.status for o in LocalPool(1, progress=False).run(specs, out, {})] == ["done"]
+        assert [int(float(r["env_step"])) for r in csv.DictReader(open(run / "eval.csv"))] == grid
+    info = json.loads((run / "run.json").read_text())
+    assert [(e["from"], e["to"]) for e in info["extensions"]] == [(300, 600)]
+    specs, _ = expand("sac", "adroit/Pen", 1, steps=300, overrides=tiny)  # fewer steps: nothing to do
+    assert [o.status for o in LocalPool(1, progress=False).run(specs, out, {})] == ["done"]
