@@ -105,10 +105,10 @@ def cmd_quickstart(args) -> int:
     if args.pipeline:
         return quickstart.run_pipeline_check(args.num, args.workers, Path(args.out or "results/quickstart_pipeline"),
                                              list_tasks)
-    if args.seeds < 1 or args.steps < 1:
-        raise BenchError(f"--seeds and --steps must be >= 1, got {args.seeds} and {args.steps}")
-    return quickstart.run_quickstart(args.demos, args.seeds, args.steps, Path(args.out or "results/quickstart"),
-                                     list_tasks)
+    steps = quickstart.STEPS if args.steps is None else args.steps
+    if args.seeds < 1 or steps < 1:
+        raise BenchError(f"--seeds and --steps must be >= 1, got {args.seeds} and {steps}")
+    return quickstart.run_quickstart(args.demos, args.seeds, steps, Path(args.out or "results/quickstart"), list_tasks)
 
 
 def cmd_train_base(args) -> int:
@@ -496,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("quickstart", help="the default job: a Pen base trained, then improved by Policy Decorator")
     p.add_argument("--demos", default=None, help="a local Pen demonstration file instead of the Minari download")
     p.add_argument("--seeds", type=int, default=2, help="online seeds, run in parallel (default 2)")
-    p.add_argument("--steps", type=int, default=40_000, help="env steps per online run (default 40000)")
+    p.add_argument("--steps", type=int, default=None, help="env steps per online run (default 80000)")
     p.add_argument("--out", default=None, help="sweep directory (default results/quickstart)")
     p.add_argument("--pipeline", action="store_true",
                    help="the ManiSkill pipeline check instead: StackCube demos, replay, a tiny BeT and sweep")

@@ -22,12 +22,14 @@ BASE_ARCH = "mlp"
 BASE_OVERRIDES = ["eval.every=250", "eval.episodes=40"]
 BASE_TARGET = 0.65  # the paper's Pen BeT success (tab:bet_modified): a base with room to improve
 METHODS = "policy_decorator,base"
-STEPS = 40_000
-# Departures from the paper, each measured in results/ (README "Quickstart"): a LayerNorm critic
-# (halves the early dip, results/collapse_study) and H 5k (the residual is executed sooner, so
-# the critic corrects it sooner); alpha 0.3 is the paper's Pen value.
-ONLINE_OVERRIDES = ["sac.learning_starts=2000", "sac.critic_layer_norm=True", "engine.eval_every=5000",
-                    "policy_decorator:method.alpha=0.3", "policy_decorator:method.H=5000"]
+STEPS = 80_000
+# The Pen study's best configuration (results/pen_study, variant mlp-critic_layer_norm): alpha 0.3
+# (the paper's Pen value), H 20k (its 100k scaled to a CPU budget) and a LayerNorm critic (not the
+# paper's: it halves the early dip, results/collapse_study). 80k env steps is what two seeds do
+# in about 10 minutes on 2 cores; the study's seeds are at 0.86 there (base 0.71). One torch thread
+# per run, as the study's: the thread count changes the initial weights (QR) and so the numbers.
+ONLINE_OVERRIDES = ["sac.learning_starts=2000", "sac.critic_layer_norm=True", "engine.threads=1",
+                    "policy_decorator:method.alpha=0.3", "policy_decorator:method.H=20000"]
 
 PIPELINE_ONLINE = ["sac.learning_starts=500", "sac.batch_size=128", "engine.eval_every=750",
                    "engine.eval_episodes=4", "engine.checkpoint_every=750", "engine.log_every=250"]
@@ -52,7 +54,7 @@ def run_quickstart(demos: str | None, seeds: int, steps: int, out: Path, list_ta
           f"{', stored' if trained.cached else ''}); checkpoint at step {chosen['step']}: "
           f"{chosen['success_once']:.0%} selection success")
     print(f"\n== Policy Decorator refining it online beside the base alone: {seeds} seed(s) x {steps:,} env "
-          f"steps ({STEPS:,} take about 8 minutes per seed on one core; `bench run` runs real sweeps) ==")
+          f"steps, one process per core (`bench run` runs real sweeps) ==")
     return _sweep(METHODS, TASK, BASE_ARCH, seeds, steps, ONLINE_OVERRIDES, out, str(checkpoint), report=True)
 
 

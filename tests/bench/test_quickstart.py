@@ -30,7 +30,7 @@ def test_quickstart_trains_a_base_refines_it_and_reports_the_gain(tmp_path, monk
     assert gain and int(gain[3]) == round(100 * (float(gain[2]) - float(gain[1])))
     run = tmp_path / "qs" / "adroit" / "Pen" / "policy_decorator" / "mlp" / "seed=0"
     config = (run / "config.json").read_text()
-    assert '"critic_layer_norm": true' in config and '"H": 5000' in config and '"total_steps": 400' in config
+    assert '"critic_layer_norm": true' in config and '"H": 20000' in config and '"total_steps": 400' in config
     assert len((run / "eval.csv").read_text().splitlines()) == 1 + 3  # header, steps 0, 200, 400
 
     # A second call reuses the stored base and the finished runs, and prints the same table.
