@@ -23,12 +23,14 @@ BASE_OVERRIDES = ["eval.every=250", "eval.episodes=40"]
 BASE_TARGET = 0.65  # the paper's Pen BeT success (tab:bet_modified): a base with room to improve
 METHODS = "policy_decorator,base"
 STEPS = 80_000
-# The Pen study's best configuration (results/pen_study, variant mlp-critic_layer_norm): alpha 0.3
-# (the paper's Pen value), H 20k (its 100k scaled to a CPU budget) and a LayerNorm critic (not the
-# paper's: it halves the early dip, results/collapse_study). 80k env steps is what two seeds do
-# in about 10 minutes on 2 cores; the study's seeds are at 0.86 there (base 0.71). One torch thread
-# per run, as the study's: the thread count changes the initial weights (QR) and so the numbers.
-ONLINE_OVERRIDES = ["sac.learning_starts=2000", "sac.critic_layer_norm=True", "engine.threads=1",
+# Policy Decorator as in the Pen study's best variant (results/pen_study, mlp-critic_layer_norm): alpha 0.3
+# (the paper's Pen value), H 20k (its 100k scaled to a CPU budget), a LayerNorm critic (not the
+# paper's: it halves the early dip, results/collapse_study), and learning rates 3e-4 (RLPD's; the
+# paper's 1e-4 is still at its base at 80k, README "Quickstart"). 80k env steps is what two seeds
+# do in about 9 minutes on 2 cores. One torch thread per run: the thread count changes the
+# initial weights (QR) and so the numbers.
+ONLINE_OVERRIDES = ["sac.learning_starts=2000", "sac.critic_layer_norm=True", "sac.actor_lr=3e-4",
+                    "sac.critic_lr=3e-4", "engine.threads=1",
                     "policy_decorator:method.alpha=0.3", "policy_decorator:method.H=20000"]
 
 PIPELINE_ONLINE = ["sac.learning_starts=500", "sac.batch_size=128", "engine.eval_every=750",
