@@ -18,7 +18,8 @@ from bench.executors import LocalPool
 from bench.results import align, load_results, run_table
 from bench.rundir import inspect, is_held
 from bench.sweep import ablation_points, expand
-from bench.tables import curves as curve_table, render, render_curves, summary
+from bench.tables import curves as curve_table
+from bench.tables import render, render_curves, summary
 from tasks.errors import BenchError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
