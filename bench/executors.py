@@ -150,7 +150,7 @@ def _status(spec: RunSpec, out: Path) -> tuple[str, str | None]:
     """The run's state; a done run that the spec asks more env steps of is ``short`` (to extend)."""
     state = rundir.inspect(spec.run_dir(out))
     if state.status == "done" and spec.steps is not None:
-        total = state.config.get("config", {}).get("engine", {}).get("total_steps")
+        total = state.engine.get("total_steps")
         if isinstance(total, int) and total < spec.steps:
             return "short", f"done at {total:,} env steps, {spec.steps:,} asked"
     return state.status, state.error

@@ -57,7 +57,13 @@ def run_quickstart(demos: str | None, seeds: int, steps: int, out: Path, list_ta
           f"{chosen['success_once']:.0%} selection success")
     print(f"\n== Policy Decorator refining it online beside the base alone: {seeds} seed(s) x {steps:,} env "
           f"steps, one process per core (`bench run` runs real sweeps) ==")
-    return _sweep(METHODS, TASK, BASE_ARCH, seeds, steps, ONLINE_OVERRIDES, out, str(checkpoint), report=True)
+    frame = _sweep(METHODS, TASK, BASE_ARCH, seeds, steps, ONLINE_OVERRIDES, out, str(checkpoint))
+    if frame is None:
+        return 1
+    row = frame[frame.method == "policy_decorator"].iloc[0]
+    print(f"Policy Decorator: base {row.base:.2f} -> {row.final_mean:.2f} after {steps:,} env steps "
+          f"({100 * (row.final_mean - row.base):+.0f} points, mean of {row.seeds} seed(s))")
+    return 0
 
 
 def run_pipeline_check(num: int, workers: int | None, out: Path, list_tasks) -> int:
@@ -90,12 +96,14 @@ def run_pipeline_check(num: int, workers: int | None, out: Path, list_tasks) -> 
     print(f"BeT: success {trained.final_success:.0%} over {trained.final_episodes} episodes after "
           f"{trained.steps} steps ({trained.wall_time:.0f} s); checkpoint {trained.checkpoint}")
     print("\n== a tiny sweep: Policy Decorator, Residual RL and the base alone, 2 seeds x 1500 env steps ==")
-    return _sweep("policy_decorator,residual_rl,base", "maniskill/StackCube", "bet", 2, 1500,
-                  PIPELINE_ONLINE, out, str(trained.checkpoint), report=False)
+    frame = _sweep("policy_decorator,residual_rl,base", "maniskill/StackCube", "bet", 2, 1500,
+                   PIPELINE_ONLINE, out, str(trained.checkpoint))
+    return 1 if frame is None else 0
 
 
 def _sweep(methods: str, task: str, base: str, seeds: int, steps: int, overrides: list[str], out: Path,
-           checkpoint: str, report: bool) -> int:
+           checkpoint: str):
+    """Run the sweep on this machine, print its table and figures; its summary, or None if a run failed."""
     from bench.executors import LocalPool
     from bench.plots import make_figures
     from bench.results import load_results
@@ -105,15 +113,10 @@ def _sweep(methods: str, task: str, base: str, seeds: int, steps: int, overrides
     specs, _ = expand(methods, task, seeds, base=base, steps=steps, overrides=overrides)
     outcomes = LocalPool(max(1, min(4, os.cpu_count() or 1))).run(specs, out, {(task, base): checkpoint})
     if any(o.status != "done" for o in outcomes):
-        return 1
+        return None
     table = load_results(out)
     frame = summary(table)
     print(render(frame, "markdown"), end="")
     figures = make_figures(table, out / "figures", cache_dir=out / ".cache", reps=500)
     print("figures: " + ", ".join(str(p) for p in figures if p.suffix == ".png"))
-    if report:
-        row = frame[frame.method == "policy_decorator"].iloc[0]
-        gain = 100 * (row.final_mean - row.base)
-        print(f"Policy Decorator: base {row.base:.2f} -> {row.final_mean:.2f} after {steps:,} env steps "
-              f"({gain:+.0f} points, mean of {row.seeds} seed(s))")
-    return 0
+    return frame

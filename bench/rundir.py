@@ -257,6 +257,11 @@ class RunState:
     def ok(self) -> bool:
         return not self.problems
 
+    @property
+    def engine(self) -> dict:
+        """The ``engine`` section of the stored config (empty if there is none)."""
+        return self.config.get("config", {}).get("engine", {})
+
 
 def inspect(run_dir: Path) -> RunState:
     """Read and check a run directory (never raises for a damaged one: it says so)."""
@@ -293,8 +298,7 @@ def _done_consistency(run_dir: Path, state: RunState) -> list[str]:
     """A DONE run must have the whole evaluation grid its config asks for."""
     if not state.info:
         return [f"{run_dir / INFO}: missing in a finished run"]
-    engine = state.config.get("config", {}).get("engine", {})
-    total, every = engine.get("total_steps"), engine.get("eval_every")
+    total, every = state.engine.get("total_steps"), state.engine.get("eval_every")
     if not (isinstance(total, int) and isinstance(every, int)):
         return [f"{run_dir / CONFIG}: no engine.total_steps / eval_every"]
     want = eval_grid([e["from"] for e in state.info.get("extensions", [])] + [total], every)

@@ -248,7 +248,7 @@ def _prepare(run_dir: Path, state: rundir.RunState, config: dict, defaults: dict
             raise BenchError(f"{run_dir} holds a run with a different config ({differs}); "
                              "use another --out or --force")
     info = dict(state.info)
-    old_total = state.config.get("config", {}).get("engine", {}).get("total_steps")
+    old_total = state.engine.get("total_steps")
     new_total = config["engine"]["total_steps"]
     if state.status == "done":
         if new_total <= old_total:
