@@ -85,10 +85,15 @@ def dataset_fingerprint(dataset: DemoDataset) -> str:
     return h.hexdigest()[:16]
 
 
+# Options added after bases were cached: at these defaults they leave a base's key as it was.
+LATER_OPTIONS = {("eval", "rollout_mode"): "eval", ("optim", "obs_noise"): 0.0}
+
+
 def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
     config_dict = to_dict(config)
-    if config_dict["eval"]["rollout_mode"] == "eval":  # the default keeps the keys of bases trained before the option
-        del config_dict["eval"]["rollout_mode"]
+    for (section, name), default in LATER_OPTIONS.items():
+        if config_dict[section][name] == default:
+            del config_dict[section][name]
     payload = json.dumps({"task": spec.id, "data": fingerprint, "config": config_dict}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 

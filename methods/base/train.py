@@ -42,6 +42,8 @@ class OptimConfig:
     warmup: linear warm-up steps, then cosine decay (0 = constant learning rate).
     ema_decay: EMA of the weights used for evaluation (0 = none; Diffusion Policy uses it).
     grad_clip: gradient-norm clip.
+    obs_noise: std of Gaussian noise added to each batch's z-scored observations (0 = none): a
+        common behaviour-cloning regulariser that widens the states a policy acts well from.
     """
 
     steps: int = 1000
@@ -52,6 +54,7 @@ class OptimConfig:
     warmup: int = 0
     ema_decay: float = 0.0
     grad_clip: float = 10.0
+    obs_noise: float = 0.0
 
 
 @dataclass
@@ -123,6 +126,8 @@ def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str]
     config = apply_overrides(config, overrides)
     if config.optim.steps < 1 or config.optim.batch_size < 1 or config.optim.lr <= 0:
         raise BenchError("optim.steps and optim.batch_size must be >= 1 and optim.lr > 0")
+    if config.optim.obs_noise < 0:
+        raise BenchError(f"optim.obs_noise must be >= 0, got {config.optim.obs_noise}")
     if config.eval.every < 1 or config.eval.episodes < 1 or config.eval.envs < 1:
         raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
     if config.eval.model_split not in ("source", "target", "all"):
@@ -199,6 +204,8 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
         for step in range(1, o.steps + 1):
             model.train()
             obs, actions = sampler.batch(torch.randint(len(sampler), (o.batch_size,), generator=generator))
+            if o.obs_noise > 0:  # drawn only when on, so bases trained without it keep their numbers
+                obs = obs + o.obs_noise * torch.randn(obs.shape, generator=generator)
             loss = model.loss(obs, actions)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -67,12 +67,29 @@ def test_a_bet_selected_with_dropout_on_records_the_mode_its_checkpoints_prefer(
     assert "needs a base with dropout" in capsys.readouterr().err
 
 
-def test_the_rollout_mode_option_keeps_the_cache_keys_of_earlier_bases():
+def test_options_added_later_keep_the_cache_keys_of_earlier_bases():
     spec = get_task("adroit/Door")
-    # keys computed by the code before eval.rollout_mode existed
+    # keys computed by the code before eval.rollout_mode and optim.obs_noise existed
     assert run_key(spec, resolve_config("bet", spec, "quick", [], 0), "0" * 16) == "729271666d19"
     assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20"], 0), "0" * 16) == "5c01315dfabd"
+    assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20", "optim.obs_noise=0"], 0),
+                   "0" * 16) == "5c01315dfabd"
     assert run_key(spec, resolve_config("bet", spec, "quick", ["eval.rollout_mode=dropout"], 0), "0" * 16) != "729271666d19"
+    assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20", "optim.obs_noise=0.1"], 0),
+                   "0" * 16) != "5c01315dfabd"
+
+
+def test_observation_noise_changes_the_trained_weights(capsys, door_file):
+    import torch
+
+    plain = train(capsys, door_file)
+    noisy = train(capsys, door_file, "--set", "optim.obs_noise=0.3")
+    assert noisy["run_dir"] != plain["run_dir"]
+    w = [torch.load(r["run_dir"] + "/checkpoints/step20.pt", weights_only=True)["state_dict"] for r in (plain, noisy)]
+    assert any(not torch.equal(w[0][k], w[1][k]) for k in w[0])
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "optim.obs_noise=-1"]) == 2
+    assert "optim.obs_noise must be >= 0" in capsys.readouterr().err
 
 
 def test_checkpoint_near_takes_the_closest_success_and_the_earliest_on_a_tie(tmp_path):
