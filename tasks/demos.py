@@ -123,11 +123,20 @@ def _generate_cached(spec: TaskSpec, num: int, seed: int, out: Path | None, work
                 hit = dataset.save(path)
             return DemoResult(dataset, hit, cached=True, report=_report_of(dataset.meta))
     spec.require_available()
+    partial = partial_demo_path(path)
+    if force:
+        partial.unlink(missing_ok=True)
     dataset, report = maniskill_demos.generate(spec, num, seed=seed, workers=workers, progress=progress,
-                                               file_hint=file_hint)
+                                               file_hint=file_hint, partial=partial)
     dataset.validate_for(spec, "generated demos")
     dataset.save(path)
+    partial.unlink(missing_ok=True)
     return DemoResult(dataset, path, cached=False, report=report)
+
+
+def partial_demo_path(path: Path) -> Path:
+    """Where an interrupted generation of ``path`` keeps its work (not matched as a cached set)."""
+    return path.with_name(f"partial_{path.name}")
 
 
 def _report_of(meta: dict) -> dict:

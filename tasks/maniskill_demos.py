@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -152,11 +153,15 @@ def _solve_seed(seed: int) -> tuple[int, Episode | None, str]:
 
 
 def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None,
-             progress: bool = True, file_hint: str = "--from PATH") -> tuple[DemoDataset, dict]:
+             progress: bool = True, file_hint: str = "--from PATH",
+             partial: Path | None = None) -> tuple[DemoDataset, dict]:
     """Generate ``num`` successful demos for ``spec``; seeds start at ``seed``.
 
     Returns the dataset and a report: attempts, failures (with reasons counted), wall time.
-    ``file_hint`` is how the command in use takes a demonstration file instead.
+    ``file_hint`` is how the command in use takes a demonstration file instead. With
+    ``partial``, the work so far is saved there every ``num // 20`` kept demos and a later call
+    with the same request continues from it, with the same result as an uninterrupted one
+    (every seed before the saved point has been tried); the caller deletes it when done.
     """
     if not has_solution(spec.env_id):
         raise BenchError(f"ManiSkill has no motion-planning solution for {spec.env_id}; "
@@ -166,11 +171,16 @@ def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None
     require_render_device()  # in the parent: a driver problem is one line, not one per worker
     workers = max(1, min(workers or os.cpu_count() or 1, num))
     start = time.time()
-    kept: dict[int, Episode] = {}
-    failures: dict[int, str] = {}
-    next_seed = seed
+    kept, failures, next_seed, earlier = _resume(partial, spec, seed)
+    resumed = len(kept)
+    save_every, saved = max(1, num // 20), len(kept)
+
+    def elapsed() -> float:
+        return round(earlier + time.time() - start, 2)
+
     with _progress_bar(num, spec.id, progress) as bar, \
             _worker_pool(workers, spec.env_id, spec.control_mode) as pool:
+        bar.update(min(resumed, num))
         while len(kept) < num:
             # Ask for what is still missing plus a margin for failures, in seed order.
             need = num - len(kept)
@@ -187,19 +197,56 @@ def generate(spec: TaskSpec, num: int, seed: int = 0, workers: int | None = None
                     if progress and bar.disable and len(kept) % max(1, num // 10) == 0:
                         # plain lines instead of a bar when stderr is a log file
                         print(f"demos {spec.id}: {len(kept)}/{num} kept, {len(failures)} failed, "
-                              f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
+                              f"{elapsed():.0f} s", file=sys.stderr, flush=True)
+                    if partial is not None and len(kept) - saved >= save_every and len(kept) < num:
+                        _save_partial(partial, spec, seed, kept, failures, s + 1, elapsed())
+                        saved = len(kept)
                 bar.set_postfix(failed=len(failures))
-    episodes = [kept[s] for s in sorted(kept)]
+    episodes = [kept[s] for s in sorted(kept)][:num]
     attempts = len(episodes) + len(failures)
+    report = {"attempts": attempts, "failed": len(failures), "failure_reasons": _reasons(failures),
+              "seconds": elapsed(), "workers": workers}
+    if resumed:
+        report["resumed_from"] = resumed
+    return DemoDataset(episodes, _meta(spec, seed, report)), report
+
+
+def _meta(spec: TaskSpec, seed: int, report: dict) -> dict:
+    return {"task": spec.id, "env_id": spec.env_id, "control_mode": spec.control_mode,
+            "source": "maniskill_motion_planning", "first_seed": seed, **report}
+
+
+def _reasons(failures: dict[int, str]) -> dict[str, int]:
     reasons: dict[str, int] = {}
     for r in failures.values():
         key = r.split(":")[0]
         reasons[key] = reasons.get(key, 0) + 1
-    report = {"attempts": attempts, "failed": len(failures), "failure_reasons": reasons,
-              "seconds": round(time.time() - start, 2), "workers": workers}
-    meta = {"task": spec.id, "env_id": spec.env_id, "control_mode": spec.control_mode,
-            "source": "maniskill_motion_planning", "first_seed": seed, **report}
-    return DemoDataset(episodes, meta), report
+    return reasons
+
+
+def _save_partial(path: Path, spec: TaskSpec, seed: int, kept: dict[int, Episode],
+                  failures: dict[int, str], next_seed: int, seconds: float) -> None:
+    """The kept demos, the failed seeds and the first untried seed (written atomically)."""
+    meta = _meta(spec, seed, {"seconds": seconds})
+    meta.update(partial=True, next_seed=next_seed, failures={str(k): v for k, v in failures.items()})
+    DemoDataset([kept[s] for s in sorted(kept)], meta).save(path)
+
+
+def _resume(path: Path | None, spec: TaskSpec, seed: int) -> tuple[dict[int, Episode], dict[int, str], int, float]:
+    """What an earlier, interrupted call saved for this request; nothing if absent or unusable."""
+    fresh = ({}, {}, seed, 0.0)
+    if path is None or not path.exists():
+        return fresh
+    try:
+        dataset = DemoDataset.load(path)
+    except BenchError:
+        return fresh  # a damaged partial file is redone, not trusted
+    m = dataset.meta
+    if not m.get("partial") or (m.get("env_id"), m.get("control_mode"), m.get("first_seed")) != (
+            spec.env_id, spec.control_mode, seed) or any(e.seed is None for e in dataset.episodes):
+        return fresh
+    kept = {int(e.seed): e for e in dataset.episodes}
+    return kept, {int(k): v for k, v in m["failures"].items()}, int(m["next_seed"]), float(m["seconds"])
 
 
 @contextlib.contextmanager

@@ -1,10 +1,16 @@
-"""Generated ManiSkill demos: success only, seeded, cached, and replayable open-loop."""
+"""Generated ManiSkill demos: success only, seeded, cached, resumable, and replayable open-loop."""
 
+import os
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tasks.dataset import DemoDataset
 from tasks.demos import obtain
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError
@@ -77,3 +83,25 @@ def test_pushchair_says_it_is_not_in_maniskill3_and_offers_no_file_flag():
     message = str(info.value)
     assert "unavailable" in message and "ManiSkill3 does not include" in message, message
     assert "--demos" not in message and "--from" not in message, "a file cannot make the env exist"
+
+
+def test_a_killed_generation_resumes_with_the_same_demos(stackcube_demos, tmp_path):
+    cmd = [sys.executable, "-m", "bench.cli", "demos", "maniskill/StackCube", "--num", "5", "--workers", "1",
+           "--out", str(tmp_path), "--json"]
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).parents[2], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not list(tmp_path.glob("partial_*.npz")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the workers too, mid-demo
+    proc.wait()
+    (partial,) = tmp_path.glob("partial_*.npz")
+    saved = DemoDataset.load(partial).num_episodes
+    assert 1 <= saved < 5
+    resumed = obtain("maniskill/StackCube", num=5, out=tmp_path, workers=1, progress=False)
+    assert not resumed.cached and resumed.report["resumed_from"] == saved
+    assert not partial.exists() and resumed.dataset.num_episodes == 5
+    seeds = [e.seed for e in resumed.dataset.episodes]
+    assert seeds == sorted(seeds) and seeds[:3] == [e.seed for e in stackcube_demos.dataset.episodes]
+    for mine, fresh in zip(resumed.dataset.episodes, stackcube_demos.dataset.episodes):
+        np.testing.assert_array_equal(mine.actions, fresh.actions)  # as if never interrupted
