@@ -3,7 +3,8 @@
 Generated datasets are cached under the data directory (``$BENCH_DATA``, default the user
 cache dir) with a key naming everything that determines them, so repeating a request is
 instant; a smaller request reuses a larger cached set with the same first seed, because
-generation keeps the first successful seeds in order.
+generation keeps the first successful seeds in order. An interrupted generation leaves its work in
+``partial_<file>`` beside the entry, and the same request resumes from it.
 """
 
 from __future__ import annotations
