@@ -140,20 +140,33 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
         progress: progress bars on a terminal.
         file_hint: how the calling command takes a demonstration file (for error messages).
     """
-    from tasks.demos import data_dir, obtain
+    from tasks.demos import data_dir
     from tasks.registry import get_task
 
     spec = get_task(task)
     config = resolve_config(arch, spec, profile, overrides or [], seed)  # validate before any work
-    generated = demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
-    if generated:
-        num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
-        demos = obtain(spec, num=num, progress=progress, file_hint=file_hint)
-    else:
-        demos = obtain(spec, from_path=demos_path, minari_id=minari_id, file_hint=file_hint)
-        config = replace(config, num_demos=num_demos) if num_demos else config
+    demos = task_demos(spec, profile, demos_path, minari_id, num_demos, progress, file_hint)
+    if not _generated(spec, demos_path, minari_id) and num_demos:
+        config = replace(config, num_demos=num_demos)  # the first N of the file, in the key
     result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
     return result, demos
+
+
+def _generated(spec: TaskSpec, demos_path, minari_id) -> bool:
+    return demos_path is None and minari_id is None and spec.demo_source == "motion_planning"
+
+
+def task_demos(spec: TaskSpec, profile: str = "quick", demos_path: str | None = None, minari_id: str | None = None,
+               num_demos: int | None = None, progress: bool = True, file_hint: str = "--demos PATH") -> DemoResult:
+    """The demonstrations a base is trained on (and methods that learn from demos read): a file,
+    Minari, or the task's generated demos (``num_demos`` of them, by default 100 for the quick
+    profile and the paper's count for the paper profile). ``num_demos`` does not cut a file here."""
+    from tasks.demos import obtain
+
+    if _generated(spec, demos_path, minari_id):
+        num = num_demos or (spec.paper_num_demos if profile == "paper" else QUICK_NUM_DEMOS)
+        return obtain(spec, num=num, progress=progress, file_hint=file_hint)
+    return obtain(spec, from_path=demos_path, minari_id=minari_id, file_hint=file_hint)
 
 
 def _result_from(run_dir: Path, cached: bool) -> BaseTrainResult:

@@ -81,8 +81,8 @@ def base_archs() -> list[str]:
 
 def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
             steps: int | None = None, overrides: list[str] | None = None) -> RunConfig:
-    """The run's config: defaults, then the profile, then ``--steps``, then ``--set``; all
-    validated before any work starts."""
+    """The run's config: defaults, then the profile, then the method's ``run_defaults``, then
+    ``--steps``, then ``--set``; all validated before any work starts."""
     spec = get_task(task)
     available, reason = spec.availability()
     if not available:
@@ -99,8 +99,8 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
         raise BenchError(f"--steps must be >= 1, got {steps}")
     config = RunConfig(task=spec.id, method_name=method, base=base, base_profile=profile, seed=seed,
                        method=cls.Config())
-    config = apply_overrides(config, list(PROFILES[profile]) + ([f"engine.total_steps={steps}"] if steps else [])
-                             + list(overrides or []))
+    config = apply_overrides(config, list(PROFILES[profile]) + list(cls.run_defaults)
+                             + ([f"engine.total_steps={steps}"] if steps else []) + list(overrides or []))
     if config.engine.total_steps is None:
         total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
@@ -236,7 +236,7 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         for note in notes:
             info.setdefault("repairs", []).append(note)
         rundir.write_json(run_dir / rundir.INFO, info)
-        return _run(config, run_dir, info, make_base, chunk, progress)
+        return _run(config, run_dir, info, make_base, chunk, progress, _demo_loader(spec, config, demos, progress))
 
 
 def _prepare(run_dir: Path, state: rundir.RunState, config: dict, defaults: dict) -> tuple[dict, list[dict]]:
@@ -283,11 +283,12 @@ def _clear(run_dir: Path) -> None:
         shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
-def _run(config: RunConfig, run_dir: Path, info: dict, make_base, chunk: int, progress: bool) -> dict:
+def _run(config: RunConfig, run_dir: Path, info: dict, make_base, chunk: int, progress: bool, demos) -> dict:
     status, error, summary, engine = "failed", None, {}, None
     try:
         engine = build_engine(config, rundir.RunFiles(run_dir), make_base, chunk, progress,
-                              tensorboard_dir=run_dir / "tensorboard" if config.engine.tensorboard else None)
+                              tensorboard_dir=run_dir / "tensorboard" if config.engine.tensorboard else None,
+                              demos=demos)
         info["method_resolved"] = engine.method.resolved()
         summary = engine.run()
         status = "done"
@@ -326,15 +327,16 @@ def _plugin_hint(error: BenchError, out) -> BenchError:
 
 
 def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progress: bool = True,
-                 tensorboard_dir: Path | None = None) -> Engine:
-    """The engine for ``config``, with its envs and method built (seeded from the config)."""
+                 tensorboard_dir: Path | None = None, demos=None) -> Engine:
+    """The engine for ``config``, with its envs and method built (seeded from the config);
+    ``demos``: the method's demonstration loader (``MethodContext.demos``)."""
     from tasks.envs import make_vec_env
 
     spec, cls = get_task(config.task), get_method(config.method_name)
     torch.manual_seed(config.seed)
     ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
-                        generator=torch.Generator().manual_seed(config.seed + 2))
+                        generator=torch.Generator().manual_seed(config.seed + 2), demos=demos)
     eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1)
     train_env = make_vec_env(spec, config.engine.num_envs, config.seed) if cls.learns else eval_env
     try:
@@ -356,6 +358,17 @@ def _tensorboard(folder: Path | None):
     except ImportError:
         raise BenchError("engine.tensorboard=true needs the tensorboard package: pip install tensorboard") from None
     return SummaryWriter(str(folder))
+
+
+def _demo_loader(spec, config: RunConfig, demos_path, progress):
+    """num_demos -> the task's demonstrations, from the source base training uses."""
+    def load(num_demos: int | None = None):
+        from bench.bases import task_demos
+
+        return task_demos(spec, config.base_profile, demos_path, num_demos=num_demos, progress=progress,
+                          file_hint="--demos TASK=PATH").dataset
+
+    return load
 
 
 def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):

@@ -153,6 +153,7 @@ class Engine:
                 fields["discount"] = 0
             capacity = sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
             self.buffer = ReplayBuffer(capacity, fields)
+        self.offline = self._offline_buffer(fields) if method.learns and method.offline_ratio > 0 else None
         self.n_step = NStepReturns(sac.n_step, sac.gamma, train_env.num_envs) if method.learns and sac.n_step > 1 else None
         self.count = Counters(next_checkpoint=cfg.checkpoint_every, next_log=cfg.log_every)
         self.seconds = {"collect": 0.0, "update": 0.0, "eval": 0.0}
@@ -268,7 +269,7 @@ class Engine:
         sums: dict[str, torch.Tensor] = {}
         actor = self.count.updates >= self.sac.critic_warmup
         for _ in range(self.sac.updates_per_round):
-            batch = self.buffer.sample(self.sac.batch_size, self.generator)
+            batch = self._sample()
             for key, value in self.agent.update(batch, self.method, self.generator, actor).items():
                 sums[key] = sums[key] + value if key in sums else value
         self.count.updates += self.sac.updates_per_round
@@ -279,6 +280,43 @@ class Engine:
         for key, value in sums.items():
             self.window.losses[key] = self.window.losses.get(key, 0.0) + value
         self.seconds["update"] += time.perf_counter() - start
+
+    def _sample(self) -> dict[str, torch.Tensor]:
+        """One update's batch: online rows, and the method's share of offline rows beside them."""
+        size = self.sac.batch_size
+        if self.offline is None:
+            return self.buffer.sample(size, self.generator)
+        n_offline = round(size * self.method.offline_ratio)
+        online = self.buffer.sample(size - n_offline, self.generator)
+        offline = self.offline.sample(n_offline, self.generator)
+        return {key: torch.cat([online[key], offline[key]]) for key in online}
+
+    def _offline_buffer(self, fields: dict[str, int]) -> ReplayBuffer:
+        """The method's offline episodes as rows of the online layout (every field, extras too),
+        their rewards shifted and n-step summed alike. Not checkpointed: a resumed run rebuilds
+        the same rows."""
+        episodes = self.method.offline_transitions()
+        n_step = NStepReturns(self.sac.n_step, self.sac.gamma, 1) if self.sac.n_step > 1 else None
+        next_keys = ("next_obs", "terminated")
+        parts = []
+        for episode in episodes:
+            episode = {**episode, "reward": episode["reward"] + self.cfg.reward_shift}
+            if n_step is None:
+                parts.append(episode)
+                continue
+            length = len(episode["reward"])
+            for t in range(length):
+                rows = n_step.push({k: v[t:t + 1] for k, v in episode.items()}, next_keys,
+                                   torch.tensor([t == length - 1]))
+                if rows is not None:
+                    parts.append(rows)
+        missing = set(fields) - set(parts[0]) if parts else set()
+        if missing or not parts:
+            raise ValueError(f"offline transitions lack fields {sorted(missing) or sorted(fields)}")
+        rows = {key: torch.cat([p[key] for p in parts]) for key in fields}
+        buffer = ReplayBuffer(len(rows["reward"]), fields)
+        buffer.add(rows)
+        return buffer
 
     def _cut_episodes(self) -> None:
         """End every training episode in progress as a truncation and start the next ones in

@@ -13,9 +13,11 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``uses_base`` / ``learns`` | needs a frozen base policy / trains anything at all |
 | ``ablations`` | ``{family: [(variant suffix, overrides), ...]}`` for ``bench run --ablation`` |
 | ``eval_metrics`` | extra columns of ``on_eval``'s rows that results and plots should keep |
+| ``run_defaults`` | ``--set``-style overrides applied after the profile and before the user's (RLPD's LayerNorm critic) |
+| ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 
 **Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
-is the method's RNG, checkpointed by the engine)
+is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task's demonstrations)
 
 | hook | called | must return |
 |---|---|---|
@@ -28,6 +30,7 @@ is the method's RNG, checkpointed by the engine)
 | ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
 | ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
+| ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
 | ``on_eval(result, step, evaluate)`` | after each reported evaluation; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum) | dict of extra row values |
 | ``train_metrics()`` | each training-log row | dict of floats |
 | ``resolved()`` | once, recorded in run.json | the option values actually used (defaults looked up) |
@@ -96,6 +99,8 @@ class MethodContext:
         chunk: env steps per decision (the base's action chunk; 1 without a base).
         seed: the run's seed.
         generator: the method's own RNG (its state is checkpointed by the engine).
+        demos: (num_demos or None) -> the task's ``DemoDataset`` (the run's ``--demos`` file, else
+            the task's source, as for base training); loaded only when called.
     """
 
     spec: TaskSpec
@@ -106,6 +111,7 @@ class MethodContext:
     chunk: int
     seed: int
     generator: torch.Generator
+    demos: Callable | None = None
 
 
 @dataclass
@@ -126,6 +132,7 @@ class Method:
     learns: ClassVar[bool] = True
     ablations: ClassVar[Ablations] = {}
     eval_metrics: ClassVar[tuple[str, ...]] = ()
+    run_defaults: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
@@ -149,6 +156,13 @@ class Method:
 
     def extra_fields(self) -> dict[str, int]:
         return {}
+
+    @property
+    def offline_ratio(self) -> float:
+        return 0.0
+
+    def offline_transitions(self) -> list[dict[str, torch.Tensor]]:
+        return []
 
     # ---- acting -------------------------------------------------------------------------------
     def act(self, obs: torch.Tensor, mode: str, step: int) -> ActOut:
@@ -307,7 +321,7 @@ class ResidualMethod(BasePolicyMethod):
 
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
-             "methods.plugins.sac")
+             "methods.plugins.sac", "methods.plugins.rlpd")
 _discovered = False
 
 

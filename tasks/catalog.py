@@ -8,6 +8,8 @@ base-policy success from ``tab:bet_modified`` and
 
 from __future__ import annotations
 
+import numpy as np
+
 from tasks.registry import TaskSpec, register_task
 
 MANISKILL_HORIZON = 200
@@ -43,19 +45,36 @@ register_task(TaskSpec(
     unavailable_reason="PushChair is a ManiSkill2 (SAPIEN 2) task that ManiSkill3 does not include",
 ))
 
+
+# gymnasium-robotics' goal tests (``goal_achieved`` in each env's ``step``), read off the
+# observation after the step; Hammer's goal position is not in its observation.
+def _door_success(obs: np.ndarray) -> np.ndarray:
+    return obs[..., 28] >= 1.35  # the door hinge angle
+
+
+def _pen_success(obs: np.ndarray) -> np.ndarray:
+    distance = np.linalg.norm(obs[..., 39:42], axis=-1)  # pen position - goal position
+    similarity = (obs[..., 33:36] * obs[..., 36:39]).sum(-1)  # pen axis . goal axis
+    return (distance < 0.075) & (similarity > 0.95)
+
+
+def _relocate_success(obs: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(obs[..., 36:39], axis=-1) < 0.1  # object position - target position
+
+
 ADROIT = [
-    # name, obs, act, horizon, base success (BeT, modified)
-    ("Door", 39, 28, 300, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}),
-    ("Pen", 45, 24, 200, {"bet": 0.65, "bet_modified": 0.63}),
-    ("Hammer", 46, 26, 400, {"bet": 0.23, "bet_modified": 0.21}),
-    ("Relocate", 39, 30, 400, {"bet": 0.20, "bet_modified": 0.13}),
+    # name, obs, act, horizon, base success (BeT, modified), success from observations
+    ("Door", 39, 28, 300, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}, _door_success),
+    ("Pen", 45, 24, 200, {"bet": 0.65, "bet_modified": 0.63}, _pen_success),
+    ("Hammer", 46, 26, 400, {"bet": 0.23, "bet_modified": 0.21}, None),
+    ("Relocate", 39, 30, 400, {"bet": 0.20, "bet_modified": 0.13}, _relocate_success),
 ]
-for name, obs_dim, act_dim, horizon, base in ADROIT:
+for name, obs_dim, act_dim, horizon, base, success_from_obs in ADROIT:
     register_task(TaskSpec(
         id=f"adroit/{name}", suite="adroit", env_id=f"AdroitHand{name}-v1",
         obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, paper_obs_dim=obs_dim,
         demo_source="minari", minari_id=f"D4RL/{name.lower()}/human-v2", paper_num_demos=25,
-        paper_base_success=base,
+        paper_base_success=base, success_from_obs=success_from_obs,
     ))
 
 # Not in the paper: fast ManiSkill3 tasks with motion-planning demos and no asset download,

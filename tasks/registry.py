@@ -12,6 +12,8 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from tasks.errors import BenchError, unknown_choice
 
 
@@ -28,6 +30,9 @@ class TaskSpec:
         act_dim: action size; actions live in [-1, 1]^act_dim.
         horizon: episode length limit in simulator steps (the paper's, appendix ``tab:tasks``).
         success_signal: how success is read, documented for users.
+        success_from_obs: the env's success test read off observations ((N, D) -> (N,) bool), for
+            labelling demonstrations that record no per-step success (offline data); None if the
+            observation does not hold what the test needs.
         paper_base_success: the paper's offline success rates of its base policies (references).
         paper_obs_dim: the observation size the paper reports (ManiSkill2 differs from ManiSkill3).
         demo_source: ``motion_planning`` (generated here), ``minari`` or ``none``.
@@ -48,6 +53,7 @@ class TaskSpec:
     horizon: int
     control_mode: str | None = None
     success_signal: str = 'info["success"] at the step'
+    success_from_obs: Callable[[np.ndarray], np.ndarray] | None = None
     paper_base_success: dict[str, float] = field(default_factory=dict)
     paper_obs_dim: int | None = None
     demo_source: str = "none"

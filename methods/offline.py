@@ -1,0 +1,58 @@
+"""Demonstrations as offline transitions for the SAC core (RLPD's symmetric sampling).
+
+Each demo becomes the rows an online episode taking the same actions would have stored: the
+sparse reward is 1 at the first step whose next observation succeeds, and that step ends the
+episode as terminated (the envs end episodes at first success), so the steps after it are
+dropped. A demo that never succeeds ends as a truncation, which SAC bootstraps through; without
+its final observation its last step has no s' and is dropped. Success comes from the demo's
+own per-step record, else from the task's test on observations (``TaskSpec.success_from_obs``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from tasks.dataset import DemoDataset
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec
+
+
+def demo_transitions(dataset: DemoDataset, spec: TaskSpec) -> list[dict[str, torch.Tensor]]:
+    """One dict per demo: ``obs``, ``next_obs``, ``actor_out`` (the action, clipped to [-1, 1]),
+    ``reward`` ({0, 1}, unshifted) and ``terminated``, each with one row per kept step."""
+    episodes = []
+    for i, ep in enumerate(dataset.episodes):
+        obs = np.asarray(ep.observations, np.float32)
+        if ep.final_observation is not None:
+            next_obs = np.concatenate([obs[1:], np.asarray(ep.final_observation, np.float32)[None]])
+        else:
+            next_obs = obs[1:]
+        steps = len(next_obs)
+        if ep.success is not None:
+            success = np.asarray(ep.success[:steps], bool)
+        elif spec.success_from_obs is not None:
+            success = np.asarray(spec.success_from_obs(next_obs), bool)
+        else:
+            raise BenchError(f"demo {i} records no per-step success and {spec.id} has no success test on "
+                             "observations: offline transitions need success labels")
+        hits = np.flatnonzero(success)
+        steps = int(hits[0]) + 1 if len(hits) else steps
+        if steps == 0:
+            continue
+        episodes.append({
+            "obs": torch.from_numpy(obs[:steps]),
+            "next_obs": torch.from_numpy(next_obs[:steps]),
+            "actor_out": torch.from_numpy(np.clip(np.asarray(ep.actions[:steps], np.float32), -1, 1)),
+            "reward": torch.from_numpy(success[:steps].astype(np.float32)),
+            "terminated": torch.from_numpy(success[:steps].astype(np.float32)),
+        })
+    if not episodes:
+        raise BenchError("the demonstrations hold no transitions")
+    return episodes
+
+
+def summary(episodes: list[dict[str, torch.Tensor]]) -> dict:
+    """Counts recorded in run.json."""
+    return {"episodes": len(episodes), "transitions": sum(len(e["reward"]) for e in episodes),
+            "successful": sum(int(e["terminated"][-1] > 0) for e in episodes)}
