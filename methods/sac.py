@@ -53,6 +53,9 @@ class SACConfig:
             it halves and shortens Policy Decorator's early dip (results/collapse_study).
         n_step: bootstrap after n decisions, with their discounted reward sum (1: the paper's
             1-step target; ROT uses 3). Uncorrected for the policy that acted, as DrQ-v2 and ROT.
+        target_subset: the TD target's min runs over this many critics drawn at random per update
+            (None: all of them, SAC's twin min; RLPD: 2 of its 10).
+        actor_q: how the actor loss combines the critics, ``min`` (SAC) or ``mean`` (RLPD).
     """
 
     gamma: float = 0.97
@@ -77,6 +80,8 @@ class SACConfig:
     critic_warmup: int = 0
     critic_layer_norm: bool = False
     n_step: int = 1
+    target_subset: int | None = None
+    actor_q: str = "min"
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -94,6 +99,10 @@ class SACConfig:
             raise ValueError("utd and init_entropy_coef must be > 0 and learning_starts >= 0")
         if (self.entropy_lr is not None and self.entropy_lr <= 0) or self.critic_warmup < 0:
             raise ValueError("entropy_lr must be > 0 and critic_warmup >= 0")
+        if self.target_subset is not None and not 1 <= self.target_subset <= self.num_critics:
+            raise ValueError(f"target_subset must be in [1, num_critics={self.num_critics}], got {self.target_subset}")
+        if self.actor_q not in ("min", "mean"):
+            raise ValueError(f"actor_q must be min or mean, got {self.actor_q!r}")
 
     @property
     def updates_per_round(self) -> int:
@@ -232,7 +241,8 @@ class SACAgent(nn.Module):
     def _actor_update(self, batch, method, generator, beta) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator)
-        q_pi = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True).min(0).values
+        q_all = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True)
+        q_pi = q_all.mean(0) if cfg.actor_q == "mean" else q_all.min(0).values
         actor_loss = method.actor_loss(self, batch, (beta * log_prob - q_pi).mean(), log_prob)
         self.actor_optim.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -252,11 +262,16 @@ class SACAgent(nn.Module):
 
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
                    generator: torch.Generator) -> torch.Tensor:
-        """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')); one gamma per
+        """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')), j over all critics
+        or a random ``target_subset`` of them; one gamma per
         decision, so per chunk for chunked bases (as the official code). n-step rows carry their
         own ``discount`` (gamma^m) and reward sum."""
         next_out, next_log_prob = self.actor(method.actor_input(batch["next_obs"], batch, next_state=True), generator)
-        q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True).min(0).values
+        q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True)
+        subset = self.cfg.target_subset
+        if subset is not None and subset < len(q_next):
+            q_next = q_next[torch.randperm(len(q_next), generator=generator)[:subset]]
+        q_next = q_next.min(0).values
         if self.cfg.entropy_backup:
             q_next = q_next - beta * next_log_prob
         discount = batch["discount"] if "discount" in batch else self.cfg.gamma

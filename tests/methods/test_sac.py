@@ -231,6 +231,45 @@ def test_sac_target_with_random_networks_matches_plain_torch():
     assert not torch.allclose(y, wrong, atol=1e-3), "the target critics, not the online ones"
 
 
+def test_rlpd_target_takes_the_min_over_a_random_subset_of_the_ensemble():
+    """target_subset=2 of 5 critics: the min over the 2 drawn (after the actor's draw at s'),
+    a different pair on the next update; target_subset=None is the min over all 5."""
+    agent = _agent(num_critics=5, entropy_backup=False, target_subset=2)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in [*agent.critic_target.parameters(), *agent.actor.parameters()]:
+            p.normal_(0, 0.7)
+    batch, gen = _batch(), torch.Generator().manual_seed(3)
+    picks, targets = [], []
+    for _ in range(2):
+        ref = torch.Generator().set_state(gen.get_state())
+        action, _ = agent.actor(batch["next_obs"][:, :1], ref)
+        picks.append(torch.randperm(5, generator=ref)[:2])
+        targets.append(agent.sac_target(batch, Hooks(), torch.tensor(0.0), gen))
+        with torch.no_grad():
+            q = agent.q(batch["next_obs"], action + batch["next_base"], target=True)
+        expected = batch["reward"] + 0.9 * (1 - batch["terminated"]) * q[picks[-1]].min(0).values
+        assert torch.allclose(targets[-1], expected, atol=1e-6)
+        assert not torch.allclose(targets[-1], batch["reward"] + 0.9 * (1 - batch["terminated"]) * q.min(0).values)
+    assert set(picks[0].tolist()) != set(picks[1].tolist())
+    with pytest.raises(ValueError, match="target_subset"):
+        SACConfig(num_critics=2, target_subset=3)
+
+
+def test_actor_q_mean_averages_the_critics_in_the_actor_loss():
+    agent = _agent(num_critics=3, actor_q="mean", init_entropy_coef=0.4)
+    batch = _random_batch()
+    old_actor = copy.deepcopy(agent.actor)
+    out = agent.update(batch, UpdateHooks(), torch.Generator().manual_seed(9))
+    gen = torch.Generator().manual_seed(9)
+    torch.randn((len(batch["obs"]), 1), generator=gen)  # the target's draw at s'
+    with torch.no_grad():
+        action, log_pi = old_actor(batch["obs"][:, :1], gen)
+        q = agent.q(batch["obs"], action + batch["base"])
+    assert out["actor_loss"].item() == pytest.approx((0.4 * log_pi - q.mean(0)).mean().item(), rel=1e-5)
+    assert out["actor_loss"].item() != pytest.approx((0.4 * log_pi - q.min(0).values).mean().item(), rel=1e-3)
+
+
 # ---- one update -----------------------------------------------------------------------------------
 
 def _random_batch(n=64, seed=0):
