@@ -34,6 +34,7 @@ import torch
 
 from methods.evaluation import EvalResult, evaluate
 from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
+from methods.offline import mc_returns
 from methods.replay import NStepReturns, ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
@@ -104,6 +105,7 @@ class Counters:
     next_eval: int = 0
     next_checkpoint: int = 0
     next_log: int = 0
+    pretrained: bool = False  # the method's offline phase is done (or it has none)
 
 
 @dataclass
@@ -179,6 +181,8 @@ class Engine:
         if not resumed:
             self.obs = self.env.reset()
         c, total = self.count, self.cfg.total_steps
+        if not c.pretrained:
+            self.pretrain()
         while True:
             while c.next_eval <= min(c.env_steps, total):  # evaluate: every grid step reached
                 self.evaluate_row(c.next_eval)
@@ -264,19 +268,35 @@ class Engine:
             c.pending -= sac.training_freq
             self._update_round()
 
-    def _update_round(self) -> None:
+    def pretrain(self) -> None:
+        """The method's offline phase (``pretrain_updates``): updates on offline batches alone
+        before the first env step, so the step-0 evaluation is the pretrained policy; then a
+        checkpoint, so a resumed run never repeats it."""
+        c, total = self.count, self.method.pretrain_updates
+        if total:
+            if self.offline is None:
+                raise ValueError(f"method {self.method.name!r} pretrains but has no offline transitions")
+            while c.updates < total:
+                self._update_round(min(self.sac.updates_per_round, total - c.updates), offline_only=True)
+            self.log_row()
+        c.pretrained = True
+        if total:
+            self.checkpoint()
+
+    def _update_round(self, updates: int | None = None, offline_only: bool = False) -> None:
         start = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
         actor = self.count.updates >= self.sac.critic_warmup
-        for _ in range(self.sac.updates_per_round):
-            batch = self._sample()
+        updates = updates or self.sac.updates_per_round
+        for _ in range(updates):
+            batch = self.offline.sample(self.sac.batch_size, self.generator) if offline_only else self._sample()
             for key, value in self.agent.update(batch, self.method, self.generator, actor).items():
                 sums[key] = sums[key] + value if key in sums else value
-        self.count.updates += self.sac.updates_per_round
+        self.count.updates += updates
         if not bool(torch.isfinite(sums["critic_loss"] + sums["actor_loss"])):  # one host sync per round
             raise Diverged(f"non-finite loss at env step {self.count.env_steps} (update {self.count.updates}): "
                            f"critic {float(sums['critic_loss']):.3g}, actor {float(sums['actor_loss']):.3g}")
-        self.window.updates += self.sac.updates_per_round
+        self.window.updates += updates
         for key, value in sums.items():
             self.window.losses[key] = self.window.losses.get(key, 0.0) + value
         self.seconds["update"] += time.perf_counter() - start
@@ -293,14 +313,17 @@ class Engine:
 
     def _offline_buffer(self, fields: dict[str, int]) -> ReplayBuffer:
         """The method's offline episodes as rows of the online layout (every field, extras too),
-        their rewards shifted and n-step summed alike. Not checkpointed: a resumed run rebuilds
-        the same rows."""
+        their rewards shifted and n-step summed alike, plus ``mc_return`` (the 1-step rows'
+        discounted return to go, Cal-QL's calibration bound; only offline-only batches carry
+        it). Not checkpointed: a resumed run rebuilds the same rows."""
         episodes = self.method.offline_transitions()
         n_step = NStepReturns(self.sac.n_step, self.sac.gamma, 1) if self.sac.n_step > 1 else None
         next_keys = ("next_obs", "terminated")
         parts = []
         for episode in episodes:
-            episode = {**episode, "reward": episode["reward"] + self.cfg.reward_shift}
+            reward = episode["reward"] + self.cfg.reward_shift
+            episode = {**episode, "reward": reward,
+                       "mc_return": mc_returns(reward, episode["terminated"], self.sac.gamma)}
             if n_step is None:
                 parts.append(episode)
                 continue
@@ -313,6 +336,7 @@ class Engine:
         missing = set(fields) - set(parts[0]) if parts else set()
         if missing or not parts:
             raise ValueError(f"offline transitions lack fields {sorted(missing) or sorted(fields)}")
+        fields = {**fields, "mc_return": 0}
         rows = {key: torch.cat([p[key] for p in parts]) for key in fields}
         buffer = ReplayBuffer(len(rows["reward"]), fields)
         buffer.add(rows)

@@ -15,6 +15,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``eval_metrics`` | extra columns of ``on_eval``'s rows that results and plots should keep |
 | ``run_defaults`` | ``--set``-style overrides applied after the profile and before the user's (RLPD's LayerNorm critic) |
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
+| ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
 
 **Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
 is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task's demonstrations)
@@ -160,6 +161,10 @@ class Method:
     @property
     def offline_ratio(self) -> float:
         return 0.0
+
+    @property
+    def pretrain_updates(self) -> int:
+        return 0
 
     def offline_transitions(self) -> list[dict[str, torch.Tensor]]:
         return []
@@ -321,7 +326,7 @@ class ResidualMethod(BasePolicyMethod):
 
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
-             "methods.plugins.sac", "methods.plugins.rlpd")
+             "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql")
 _discovered = False
 
 

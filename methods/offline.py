@@ -56,3 +56,16 @@ def summary(episodes: list[dict[str, torch.Tensor]]) -> dict:
     """Counts recorded in run.json."""
     return {"episodes": len(episodes), "transitions": sum(len(e["reward"]) for e in episodes),
             "successful": sum(int(e["terminated"][-1] > 0) for e in episodes)}
+
+
+def mc_returns(reward: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Discounted return to go of each step of one episode (Cal-QL's ``G``): summed backwards from
+    the end, except for an episode that never succeeds under a constant sparse reward, whose
+    value is that reward forever, r / (1 - gamma) (as Cal-QL labels failed sparse-reward demos)."""
+    if not bool(terminated[-1]) and bool((reward == reward[0]).all()):
+        return torch.full_like(reward, float(reward[0]) / (1 - gamma))
+    out, after = torch.empty_like(reward), 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        after = float(reward[t]) + gamma * after * (1 - float(terminated[t]))
+        out[t] = after
+    return out

@@ -56,6 +56,8 @@ class SACConfig:
         target_subset: the TD target's min runs over this many critics drawn at random per update
             (None: all of them, SAC's twin min; RLPD: 2 of its 10).
         actor_q: how the actor loss combines the critics, ``min`` (SAC) or ``mean`` (RLPD).
+        target_samples: actions sampled at s' for the TD target, which takes the max over them
+            (1: SAC's single sample; CQL's max backup: 10).
     """
 
     gamma: float = 0.97
@@ -82,13 +84,14 @@ class SACConfig:
     n_step: int = 1
     target_subset: int | None = None
     actor_q: str = "min"
+    target_samples: int = 1
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("batch_size", "training_freq", "num_critics", "n_step"):
+        for name in ("batch_size", "training_freq", "num_critics", "n_step", "target_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -263,16 +266,20 @@ class SACAgent(nn.Module):
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
                    generator: torch.Generator) -> torch.Tensor:
         """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')), j over all critics
-        or a random ``target_subset`` of them; one gamma per
+        or a random ``target_subset`` of them, maxed over ``target_samples`` draws of a'; one gamma per
         decision, so per chunk for chunked bases (as the official code). n-step rows carry their
         own ``discount`` (gamma^m) and reward sum."""
-        next_out, next_log_prob = self.actor(method.actor_input(batch["next_obs"], batch, next_state=True), generator)
-        q_next = self.q(batch["next_obs"], method.critic_action(next_out, batch, next_state=True), target=True)
+        k = self.cfg.target_samples
+        rows = batch if k == 1 else {key: value.repeat_interleave(k, 0) for key, value in batch.items()}
+        next_out, next_log_prob = self.actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator)
+        q_next = self.q(rows["next_obs"], method.critic_action(next_out, rows, next_state=True), target=True)
         subset = self.cfg.target_subset
         if subset is not None and subset < len(q_next):
             q_next = q_next[torch.randperm(len(q_next), generator=generator)[:subset]]
         q_next = q_next.min(0).values
         if self.cfg.entropy_backup:
             q_next = q_next - beta * next_log_prob
+        if k > 1:
+            q_next = q_next.view(-1, k).max(1).values
         discount = batch["discount"] if "discount" in batch else self.cfg.gamma
         return batch["reward"] + discount * (1 - batch["terminated"]) * q_next

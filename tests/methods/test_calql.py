@@ -1,0 +1,115 @@
+"""Cal-QL: Monte-Carlo returns of the demos, the calibrated conservative term by hand, the
+max backup, and the offline phase on the real Door env (resumed exactly)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bench.rundir import RunFiles
+from bench.training import build_engine, resolve
+from methods.offline import mc_returns
+from methods.sac import SACAgent, SACConfig
+from tests.methods.test_online import TINY
+from tests.methods.test_rlpd import DOOR, record_door
+
+
+def test_mc_returns_sum_to_the_success_and_value_a_failure_as_its_reward_forever():
+    gamma = 0.9
+    success = mc_returns(torch.tensor([-1.0, -1.0, 0.0]), torch.tensor([0.0, 0.0, 1.0]), gamma)
+    assert success.tolist() == pytest.approx([-1 - 0.9, -1.0, 0.0])
+    failure = mc_returns(torch.full((4,), -1.0), torch.zeros(4), gamma)
+    assert failure.tolist() == pytest.approx([-10.0] * 4)
+
+
+def calql_engine(path, dataset, overrides=(), steps=800):
+    config = resolve(DOOR, "calql", None, seed=0, steps=steps,
+                     overrides=[*TINY, "method.pretrain_updates=24", "method.cql_samples=3", *overrides])
+    return build_engine(config, RunFiles(path / "run"), progress=False, demos=lambda num: dataset)
+
+
+def test_the_conservative_term_by_hand_and_only_on_offline_batches(tmp_path):
+    dataset, _ = record_door()
+    engine = calql_engine(tmp_path, dataset)
+    method, agent = engine.method, engine.agent
+    torch.manual_seed(4)
+    with torch.no_grad():
+        for p in agent.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    batch = engine.offline.sample(5, torch.Generator().manual_seed(0))
+    batch["mc_return"] = torch.tensor([-30.0, 400.0, -2.0, 500.0, -1.0])  # two above the near-deterministic actor's -log pi ~ 250
+    gen = torch.Generator().manual_seed(7)
+    got = method.critic_loss_extra(agent, batch, gen)
+
+    ref, n, width = torch.Generator().manual_seed(7), 3, 28
+    with torch.no_grad():
+        expected = 0.0
+        here = batch["obs"].repeat_interleave(n, 0)
+        a_here, logp_here = agent.actor(here, ref)
+        a_there, logp_there = agent.actor(batch["next_obs"].repeat_interleave(n, 0), ref)
+        a_rand = torch.rand(5 * n, width, generator=ref) * 2 - 1
+        for member in agent.critic.members:
+            def q(obs, action, member=member):
+                return member(torch.cat([obs, action], -1)).squeeze(-1)
+            for b in range(5):
+                s = batch["obs"][b:b + 1].expand(n, -1)
+                g = batch["mc_return"][b]
+                sl = slice(b * n, (b + 1) * n)
+                values = torch.cat([q(s, a_rand[sl]) + width * math.log(2),
+                                    torch.maximum(q(s, a_there[sl]), g) - logp_there[sl],
+                                    torch.maximum(q(s, a_here[sl]), g) - logp_here[sl]])
+                data = q(batch["obs"][b:b + 1], batch["actor_out"][b:b + 1])[0]
+                expected += (torch.logsumexp(values, 0) - data) / 5
+    assert got.item() == pytest.approx(expected.item(), rel=1e-5)
+    method.cfg.calibrated = False  # plain CQL: the clamp was active on this batch
+    assert method.critic_loss_extra(agent, batch, torch.Generator().manual_seed(7)).item() < got.item() - 1e-3
+    online = {k: v for k, v in batch.items() if k != "mc_return"}
+    assert method.critic_loss_extra(agent, online, gen) == 0.0
+    engine.close()
+
+
+def test_the_max_backup_takes_the_best_of_k_sampled_next_actions():
+    torch.manual_seed(0)
+    agent = SACAgent(SACConfig(hidden=(8,), gamma=0.9, entropy_backup=False, target_samples=4, log_std_min=-1.0),
+                     actor_in=2, actor_out=1, critic_obs=2, critic_act=1)
+
+    class Plain:
+        def actor_input(self, obs, batch, next_state):
+            return obs
+
+        def critic_action(self, out, batch, next_state):
+            return out
+
+    batch = {"next_obs": torch.randn(3, 2), "reward": torch.tensor([0.0, -1.0, 0.5]),
+             "terminated": torch.tensor([0.0, 0.0, 1.0]), "obs": torch.randn(3, 2)}
+    y = agent.sac_target(batch, Plain(), torch.tensor(0.0), torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        nxt = batch["next_obs"].repeat_interleave(4, 0)
+        action, _ = agent.actor(nxt, torch.Generator().manual_seed(2))
+        q = agent.q(nxt, action, target=True).min(0).values.view(3, 4)
+    expected = batch["reward"] + 0.9 * (1 - batch["terminated"]) * q.max(1).values
+    assert torch.allclose(y, expected, atol=1e-6)
+    assert not torch.allclose(y, batch["reward"] + 0.9 * (1 - batch["terminated"]) * q[:, 0], atol=1e-4)
+
+
+def test_the_offline_phase_runs_first_is_evaluated_at_step_0_and_is_not_repeated_on_resume(tmp_path):
+    dataset, _ = record_door()
+    config = resolve(DOOR, "calql", None, overrides=TINY)
+    assert config.sac.target_samples == 10 and not config.sac.entropy_backup  # its run defaults
+    whole = calql_engine(tmp_path / "whole", dataset)
+    whole.run()
+    first = whole.eval_rows[0]
+    assert first["env_step"] == 0 and first["updates"] == 24 and first["policy"] == "learned"
+    assert whole.count.updates > 24 and whole.count.pretrained
+    weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
+    whole.close()
+    part = calql_engine(tmp_path / "part", dataset, steps=400)
+    part.run()
+    part.close()
+    resumed = calql_engine(tmp_path / "part", dataset)
+    resumed.run()
+    assert resumed.eval_rows[0]["updates"] == 24
+    resumed.close()
+    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
