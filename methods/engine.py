@@ -155,7 +155,12 @@ class Engine:
                 fields["discount"] = 0
             capacity = sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
             self.buffer = ReplayBuffer(capacity, fields)
-        self.offline = self._offline_buffer(fields) if method.learns and method.offline_ratio > 0 else None
+        self.offline = None
+        if method.learns and (method.offline_ratio > 0 or method.pretrain_updates > 0):
+            episodes = method.offline_transitions()
+            self.offline = self._offline_buffer(fields, episodes) if episodes else None
+        self.held: list[list[dict]] = [[] for _ in range(train_env.num_envs)]  # rows of episodes to relabel
+        self._held_next_keys: tuple[str, ...] = ()
         self.n_step = NStepReturns(sac.n_step, sac.gamma, train_env.num_envs) if method.learns and sac.n_step > 1 else None
         self.count = Counters(next_checkpoint=cfg.checkpoint_every, next_log=cfg.log_every)
         self.seconds = {"collect": 0.0, "update": 0.0, "eval": 0.0}
@@ -246,11 +251,31 @@ class Engine:
                  **out.extras, **extras}, ("next_obs", "terminated", *extras), done, episodes)
 
     def store_transition(self, transition: dict, next_keys: tuple[str, ...], done: torch.Tensor) -> None:
-        """Into the buffer: as they are, or as n-step rows once complete (``sac.n_step``)."""
+        """Into the buffer: as they are, or as n-step rows once complete (``sac.n_step``), or, for
+        a method that relabels whole episodes, held per env until each episode ends."""
+        if self.method.relabels_episodes:
+            self._held_next_keys = next_keys
+            for i, held in enumerate(self.held):
+                held.append({key: value[i] for key, value in transition.items()})
+            for i in torch.nonzero(done).flatten().tolist():
+                self._store_episode(i)
+            return
         if self.n_step is not None:
             transition = self.n_step.push(transition, next_keys, done)
         if transition is not None:
             self.buffer.add(transition)
+
+    def _store_episode(self, env: int) -> None:
+        """Env ``env``'s held episode, relabelled by the method, into the buffer (n-step if set)."""
+        held, self.held[env] = self.held[env], []
+        if not held:
+            return
+        start = time.perf_counter()
+        rows = self.method.relabel_episode({key: torch.stack([r[key] for r in held]) for key in held[0]})
+        if self.sac.n_step > 1:
+            rows = NStepReturns.of_episode(rows, self._held_next_keys, self.sac.n_step, self.sac.gamma)
+        self.buffer.add(rows)
+        self.seconds["collect"] += time.perf_counter() - start  # relabelling is part of collecting
 
     def _record_episodes(self, episodes: list) -> None:
         for ep in episodes:
@@ -274,28 +299,30 @@ class Engine:
         checkpoint, so a resumed run never repeats it."""
         c, total = self.count, self.method.pretrain_updates
         if total:
-            if self.offline is None:
-                raise ValueError(f"method {self.method.name!r} pretrains but has no offline transitions")
             while c.updates < total:
-                self._update_round(min(self.sac.updates_per_round, total - c.updates), offline_only=True)
+                self._update_round(min(self.sac.updates_per_round, total - c.updates), pretraining=True)
             self.log_row()
         c.pretrained = True
         if total:
             self.checkpoint()
 
-    def _update_round(self, updates: int | None = None, offline_only: bool = False) -> None:
+    def _update_round(self, updates: int | None = None, pretraining: bool = False) -> None:
         start = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
         actor = self.count.updates >= self.sac.critic_warmup
         updates = updates or self.sac.updates_per_round
         for _ in range(updates):
-            batch = self.offline.sample(self.sac.batch_size, self.generator) if offline_only else self._sample()
-            for key, value in self.agent.update(batch, self.method, self.generator, actor).items():
+            if pretraining:
+                batch = self.offline.sample(self.sac.batch_size, self.generator) if self.offline is not None else None
+                losses = self.method.pretrain_update(self.agent, batch, self.generator)
+            else:
+                losses = self.agent.update(self._sample(), self.method, self.generator, actor)
+            for key, value in losses.items():
                 sums[key] = sums[key] + value if key in sums else value
         self.count.updates += updates
-        if not bool(torch.isfinite(sums["critic_loss"] + sums["actor_loss"])):  # one host sync per round
+        if not bool(torch.isfinite(torch.stack([v.float() for v in sums.values()])).all()):  # one host sync
             raise Diverged(f"non-finite loss at env step {self.count.env_steps} (update {self.count.updates}): "
-                           f"critic {float(sums['critic_loss']):.3g}, actor {float(sums['actor_loss']):.3g}")
+                           + ", ".join(f"{k} {float(v):.3g}" for k, v in sums.items() if k.endswith("loss")))
         self.window.updates += updates
         for key, value in sums.items():
             self.window.losses[key] = self.window.losses.get(key, 0.0) + value
@@ -311,28 +338,19 @@ class Engine:
         offline = self.offline.sample(n_offline, self.generator)
         return {key: torch.cat([online[key], offline[key]]) for key in online}
 
-    def _offline_buffer(self, fields: dict[str, int]) -> ReplayBuffer:
+    def _offline_buffer(self, fields: dict[str, int], episodes: list[dict]) -> ReplayBuffer:
         """The method's offline episodes as rows of the online layout (every field, extras too),
         their rewards shifted and n-step summed alike, plus ``mc_return`` (the 1-step rows'
         discounted return to go, Cal-QL's calibration bound; only offline-only batches carry
         it). Not checkpointed: a resumed run rebuilds the same rows."""
-        episodes = self.method.offline_transitions()
-        n_step = NStepReturns(self.sac.n_step, self.sac.gamma, 1) if self.sac.n_step > 1 else None
-        next_keys = ("next_obs", "terminated")
         parts = []
         for episode in episodes:
             reward = episode["reward"] + self.cfg.reward_shift
             episode = {**episode, "reward": reward,
                        "mc_return": mc_returns(reward, episode["terminated"], self.sac.gamma)}
-            if n_step is None:
-                parts.append(episode)
-                continue
-            length = len(episode["reward"])
-            for t in range(length):
-                rows = n_step.push({k: v[t:t + 1] for k, v in episode.items()}, next_keys,
-                                   torch.tensor([t == length - 1]))
-                if rows is not None:
-                    parts.append(rows)
+            if self.sac.n_step > 1:
+                episode = NStepReturns.of_episode(episode, ("next_obs", "terminated"), self.sac.n_step, self.sac.gamma)
+            parts.append(episode)
         missing = set(fields) - set(parts[0]) if parts else set()
         if missing or not parts:
             raise ValueError(f"offline transitions lack fields {sorted(missing) or sorted(fields)}")
@@ -350,6 +368,8 @@ class Engine:
         final_obs = self.obs
         if self.n_step is not None and (rows := self.n_step.flush()) is not None:
             self.buffer.add(rows)  # the cut ends their episodes: shorter sums, bootstrapped
+        for env in range(len(self.held)):
+            self._store_episode(env)  # relabelled as the truncated episodes they now are
         for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
             env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))

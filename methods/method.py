@@ -14,6 +14,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``ablations`` | ``{family: [(variant suffix, overrides), ...]}`` for ``bench run --ablation`` |
 | ``eval_metrics`` | extra columns of ``on_eval``'s rows that results and plots should keep |
 | ``run_defaults`` | ``--set``-style overrides applied after the profile and before the user's (RLPD's LayerNorm critic) |
+| ``relabels_episodes`` | hold each training episode's rows until it ends and pass them through ``relabel_episode`` |
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
 
@@ -31,6 +32,8 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
 | ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
+| ``pretrain_update(agent, batch, generator)`` | each update of the offline phase (``pretrain_updates``); ``batch`` is offline rows or None | dict of loss tensors (default: a SAC update on ``batch``; ROT: behaviour cloning) |
+| ``relabel_episode(rows)`` | with ``relabels_episodes``, once per finished or cut training episode, before it is stored | its rows, e.g. with new rewards (ROT's optimal-transport reward) |
 | ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
 | ``on_eval(result, step, evaluate)`` | after each reported evaluation; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum) | dict of extra row values |
 | ``train_metrics()`` | each training-log row | dict of floats |
@@ -134,6 +137,7 @@ class Method:
     ablations: ClassVar[Ablations] = {}
     eval_metrics: ClassVar[tuple[str, ...]] = ()
     run_defaults: ClassVar[tuple[str, ...]] = ()
+    relabels_episodes: ClassVar[bool] = False
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
@@ -168,6 +172,17 @@ class Method:
 
     def offline_transitions(self) -> list[dict[str, torch.Tensor]]:
         return []
+
+    def pretrain_update(self, agent, batch: dict | None, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """One update of the offline phase; ``batch``: offline rows (None without offline transitions)."""
+        if batch is None:
+            raise BenchError(f"method {self.name!r} pretrains on offline transitions but has none")
+        return agent.update(batch, self, generator)
+
+    def relabel_episode(self, rows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """With ``relabels_episodes``: one env's finished (or cut) episode, (T, ...) rows as they
+        would be stored (reward already shifted); returns the rows to store."""
+        return rows
 
     # ---- acting -------------------------------------------------------------------------------
     def act(self, obs: torch.Tensor, mode: str, step: int) -> ActOut:
@@ -326,7 +341,8 @@ class ResidualMethod(BasePolicyMethod):
 
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
-             "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql")
+             "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
+             "methods.plugins.rot")
 _discovered = False
 
 

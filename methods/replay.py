@@ -96,6 +96,16 @@ class NStepReturns:
                     ready.append(self._emit(queue))
         return self._stack(ready)
 
+    @classmethod
+    def of_episode(cls, rows: dict[str, torch.Tensor], next_keys, n: int, gamma: float) -> dict[str, torch.Tensor]:
+        """The n-step rows of one whole episode given as (T, ...) 1-step rows (its end: done)."""
+        steps, queue, out = len(rows["reward"]), cls(n, gamma, 1), []
+        for t in range(steps):
+            ready = queue.push({k: v[t:t + 1] for k, v in rows.items()}, next_keys, torch.tensor([t == steps - 1]))
+            if ready is not None:
+                out.append(ready)
+        return {key: torch.cat([part[key] for part in out]) for key in out[0]}
+
     def flush(self) -> dict[str, torch.Tensor] | None:
         """Every env's episode ends here (a cut): emit all pending rows with their shorter sums."""
         ready = []

@@ -58,6 +58,10 @@ class SACConfig:
         actor_q: how the actor loss combines the critics, ``min`` (SAC) or ``mean`` (RLPD).
         target_samples: actions sampled at s' for the TD target, which takes the max over them
             (1: SAC's single sample; CQL's max backup: 10).
+        fixed_std: None: SAC's learned std; a number: DrQ-v2's fixed-std exploration (ROT, FISH):
+            the actor outputs tanh(mean) plus N(0, fixed_std) noise, no entropy term anywhere.
+        noise_clip: with ``fixed_std``, the noise of the target's and the actor loss's samples is
+            clipped to +-noise_clip (DrQ-v2's target smoothing); exploration noise is not.
     """
 
     gamma: float = 0.97
@@ -85,6 +89,8 @@ class SACConfig:
     target_subset: int | None = None
     actor_q: str = "min"
     target_samples: int = 1
+    fixed_std: float | None = None
+    noise_clip: float = 0.3
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -104,6 +110,8 @@ class SACConfig:
             raise ValueError("entropy_lr must be > 0 and critic_warmup >= 0")
         if self.target_subset is not None and not 1 <= self.target_subset <= self.num_critics:
             raise ValueError(f"target_subset must be in [1, num_critics={self.num_critics}], got {self.target_subset}")
+        if (self.fixed_std is not None and self.fixed_std <= 0) or self.noise_clip <= 0:
+            raise ValueError("fixed_std and noise_clip must be > 0")
         if self.actor_q not in ("min", "mean"):
             raise ValueError(f"actor_q must be min or mean, got {self.actor_q!r}")
 
@@ -136,9 +144,10 @@ class SquashedGaussianActor(nn.Module):
             nn.init.zeros_(head.bias)
         self.log_std_min, self.log_std_max = log_std_range
 
-    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None,
-                deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Returns (action in [-1, 1], log-prob or None when deterministic)."""
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
+                clip_noise: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Returns (action in [-1, 1], log-prob or None when deterministic). ``clip_noise`` is
+        for the fixed-std actor's signature (a squashed Gaussian needs no clip)."""
         h = self.trunk(x)
         mean = self.mean(h)
         if deterministic:
@@ -150,6 +159,30 @@ class SquashedGaussianActor(nn.Module):
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
                     - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), log_prob
+
+
+class FixedStdActor(nn.Module):
+    """MLP -> tanh(mean), explored with fixed-std Gaussian noise (DrQ-v2, as ROT and FISH):
+    a = clip(tanh(mean) + std * eps, -1, 1), the clip straight-through for gradients (DrQ-v2's
+    truncated normal), eps clipped to +-noise_clip where asked. Its log-prob is 0: no entropy."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], std: float, noise_clip: float):
+        super().__init__()
+        self.trunk = nn.Sequential(_mlp([in_dim, *hidden]), nn.ReLU())
+        self.mean = nn.Linear(hidden[-1], out_dim)
+        self.std, self.noise_clip = std, noise_clip
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
+                clip_noise: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        mean = torch.tanh(self.mean(self.trunk(x)))
+        if deterministic:
+            return mean, None
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device) * self.std
+        if clip_noise:
+            noise = noise.clamp(-self.noise_clip, self.noise_clip)
+        action = mean + noise
+        action = action - action.detach() + action.detach().clamp(-1, 1)
+        return action, torch.zeros(len(x), device=x.device)
 
 
 class EnsembleMLP(nn.Module):
@@ -192,7 +225,10 @@ class SACAgent(nn.Module):
                  device: torch.device | str = "cpu"):
         super().__init__()
         self.cfg = cfg
-        self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
+        if cfg.fixed_std is None:
+            self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
+        else:
+            self.actor = FixedStdActor(actor_in, actor_out, cfg.hidden, cfg.fixed_std, cfg.noise_clip)
         self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
         self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -243,7 +279,8 @@ class SACAgent(nn.Module):
 
     def _actor_update(self, batch, method, generator, beta) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator)
+        actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator,
+                                         clip_noise=True)
         q_all = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True)
         q_pi = q_all.mean(0) if cfg.actor_q == "mean" else q_all.min(0).values
         actor_loss = method.actor_loss(self, batch, (beta * log_prob - q_pi).mean(), log_prob)
@@ -252,7 +289,7 @@ class SACAgent(nn.Module):
         actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm, foreach=True)
         self.actor_optim.step()
 
-        if cfg.autotune:
+        if cfg.autotune and cfg.fixed_std is None:
             entropy_loss = -(self.log_entropy_coef * (log_prob.detach() + self.target_entropy)).mean()
             self.entropy_optim.zero_grad(set_to_none=True)
             entropy_loss.backward()
@@ -271,7 +308,8 @@ class SACAgent(nn.Module):
         own ``discount`` (gamma^m) and reward sum."""
         k = self.cfg.target_samples
         rows = batch if k == 1 else {key: value.repeat_interleave(k, 0) for key, value in batch.items()}
-        next_out, next_log_prob = self.actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator)
+        next_out, next_log_prob = self.actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator,
+                                             clip_noise=True)
         q_next = self.q(rows["next_obs"], method.critic_action(next_out, rows, next_state=True), target=True)
         subset = self.cfg.target_subset
         if subset is not None and subset < len(q_next):

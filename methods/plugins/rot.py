@@ -1,0 +1,173 @@
+"""``rot``: ROT (Haldar et al. 2022), a behaviour-cloned actor fine-tuned on optimal-transport
+rewards, regularised toward its BC self where the critic prefers it.
+
+As the Policy Decorator paper runs it (methods_spec section 8), on states: no base policy;
+``bc_updates`` updates of behaviour cloning on the demos before the first env step (so the
+step-0 evaluation is the BC actor), then a frozen copy of it, ``pi_BC``; DrQ-v2 updates
+(``run_defaults``: fixed-std 0.1 exploration, target noise clipped at 0.3, 3-step returns, no
+entropy). The env's success reward is not used: when a training episode ends, each of its
+transitions is rewarded -s * sum_j P_ij C_ij for the state it reached, with C the cosine cost
+between its z-scored observations and a demo's, P Sinkhorn's plan between them (POT,
+epsilon 0.01, ROT's fixed 100 iterations; in float64 exp(-C / 0.01) >= 1e-87 needs no log domain), against the demo whose total reward is largest, and s
+= 10 / |total| of the first episode (ROT's auto scale). The actor loss is
+
+    (1 - lambda) * -min Q(s, pi(s)) + bc_weight * lambda * -log N(a_demo; mu(s_demo), 0.1)
+
+with lambda the soft Q-filter, the share of the batch's states where min Q(s, mu_BC(s)) >
+min Q(s, mu(s)). ROT's image encoder, its target-trunk features and its 1024-wide networks
+are not used: states, and the shared 3x256 networks.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from methods.method import EXPLORE, WARMUP, Method, register_method
+from tasks.errors import BenchError
+
+
+@dataclass
+class ROTOptions:
+    """Args:
+    bc_updates: behaviour-cloning updates of the actor before the first env step (ROT's BC actor).
+    bc_weight: weight of the BC term in the actor loss (ROT: 0.03).
+    sinkhorn_epsilon: entropic regularisation of the transport plan (ROT: 0.01).
+    sinkhorn_iters: Sinkhorn iterations (ROT: 100).
+    reward_scale: s in r = -s * cost (None: 10 / |total| of the first episode, ROT's auto scale).
+    num_demos: demonstrations used (None: all of a file; generated demos: as many as base training
+        uses, 100 for the quick profile).
+    """
+
+    bc_updates: int = 5000
+    bc_weight: float = 0.03
+    sinkhorn_epsilon: float = 0.01
+    sinkhorn_iters: int = 100
+    reward_scale: float | None = None
+    num_demos: int | None = None
+
+    def __post_init__(self):
+        if self.bc_updates < 1 or self.sinkhorn_iters < 1:
+            raise ValueError("bc_updates and sinkhorn_iters must be >= 1")
+        if self.bc_weight < 0 or self.sinkhorn_epsilon <= 0:
+            raise ValueError("bc_weight must be >= 0 and sinkhorn_epsilon > 0")
+        if self.reward_scale is not None and self.reward_scale <= 0:
+            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
+        if self.num_demos is not None and self.num_demos < 1:
+            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+
+
+@register_method
+class ROT(Method):
+    name = "rot"
+    description = "ROT: a BC actor fine-tuned on optimal-transport rewards with a soft Q-filtered BC term"
+    Config = ROTOptions
+    run_defaults = ("sac.fixed_std=0.1", "sac.n_step=3", "sac.entropy_backup=False")
+    relabels_episodes = True
+
+    def __init__(self, cfg: ROTOptions, ctx):
+        super().__init__(cfg, ctx)
+        if ctx.demos is None:
+            raise BenchError("rot needs demonstrations, and this run has no demo source")
+        dataset = ctx.demos(cfg.num_demos)
+        if cfg.num_demos is not None:
+            if cfg.num_demos > dataset.num_episodes:
+                raise BenchError(f"method.num_demos={cfg.num_demos} but the demonstrations hold "
+                                 f"{dataset.num_episodes} episodes")
+            dataset = type(dataset)(dataset.episodes[:cfg.num_demos], dataset.meta)
+        self.demo_obs = torch.from_numpy(np.concatenate([e.observations for e in dataset.episodes])).float()
+        self.demo_act = torch.from_numpy(np.concatenate([e.actions for e in dataset.episodes])).float().clamp(-1, 1)
+        stats = dataset.stats
+        self.obs_mean, self.obs_std = stats.obs_mean.astype(np.float64), np.maximum(stats.obs_std, 1e-6).astype(np.float64)
+        self.demo_frames = [self._features(np.concatenate([e.observations, e.final_observation[None]])
+                                           if e.final_observation is not None else e.observations)
+                            for e in dataset.episodes]
+        self.num_demos = dataset.num_episodes
+        self.bc_actor = None  # the frozen BC actor, copied at the first online update
+        self.scale: float | None = cfg.reward_scale
+        self._lambda = torch.zeros(())
+
+    @property
+    def pretrain_updates(self) -> int:
+        return self.cfg.bc_updates
+
+    def act(self, obs, mode, step):
+        return super().act(obs, EXPLORE if mode == WARMUP else mode, step)  # explore from the BC actor
+
+    # ---- behaviour cloning and the actor loss ---------------------------------------------------
+    def _demo_nll(self, agent, size: int) -> torch.Tensor:
+        """-log N(a_demo; mu(s_demo), std) of a batch of demo steps, summed over action dims."""
+        idx = torch.randint(0, len(self.demo_obs), (size,), generator=self.generator)
+        mean, _ = agent.actor(self.demo_obs[idx], deterministic=True)
+        std = agent.cfg.fixed_std
+        z = (mean - self.demo_act[idx]) / std
+        return (0.5 * z.pow(2) + math.log(std) + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
+
+    def pretrain_update(self, agent, batch, generator):
+        loss = self._demo_nll(agent, agent.cfg.batch_size)
+        agent.actor_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(agent.actor.parameters(), agent.cfg.max_grad_norm, foreach=True)
+        agent.actor_optim.step()
+        return {"bc_loss": loss.detach()}
+
+    def actor_loss(self, agent, batch, default, log_prob):
+        if self.bc_actor is None:
+            self.bc_actor = copy.deepcopy(agent.actor).requires_grad_(False)
+        obs = batch["obs"]
+        with torch.no_grad():
+            mu_bc, _ = self.bc_actor(obs, deterministic=True)
+            mu, _ = agent.actor(obs, deterministic=True)
+            lam = (agent.q(obs, mu_bc).min(0).values > agent.q(obs, mu).min(0).values).float().mean()
+        self._lambda = lam
+        return (1 - lam) * default + self.cfg.bc_weight * lam * self._demo_nll(agent, len(obs))
+
+    # ---- optimal-transport rewards --------------------------------------------------------------
+    def _features(self, obs: np.ndarray) -> np.ndarray:
+        return (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
+
+    def ot_rewards(self, frames: np.ndarray) -> np.ndarray:
+        """Per frame of an episode (its observations and the last next one): -sum_j P_ij C_ij
+        against the closest demo (unscaled)."""
+        import ot  # POT, only where rewards are computed
+
+        x = self._features(frames)
+        x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+        best = None
+        for y in self.demo_frames:
+            y = y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-8)
+            cost = 1 - x @ y.T
+            plan = ot.sinkhorn(np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost,
+                               self.cfg.sinkhorn_epsilon, numItermax=self.cfg.sinkhorn_iters, warn=False)
+            rewards = -(plan * cost).sum(1)
+            if best is None or rewards.sum() > best.sum():
+                best = rewards
+        return best
+
+    def relabel_episode(self, rows):
+        frames = torch.cat([rows["obs"], rows["next_obs"][-1:]]).numpy()
+        rewards = self.ot_rewards(frames)
+        if self.scale is None:  # ROT's auto scale, fixed by the first episode
+            self.scale = 10.0 / max(abs(float(rewards.sum())), 1e-8)
+        return {**rows, "reward": torch.from_numpy(self.scale * rewards[1:]).float()}  # the state each step reached
+
+    # ---- bookkeeping ----------------------------------------------------------------------------
+    def train_metrics(self) -> dict[str, float]:
+        return {"q_filter_lambda": float(self._lambda), "ot_reward_scale": float(self.scale or 0.0)}
+
+    def resolved(self) -> dict:
+        return {"bc_updates": self.cfg.bc_updates, "bc_weight": self.cfg.bc_weight, "demos": self.num_demos,
+                "demo_steps": len(self.demo_obs)}
+
+    def state_dict(self) -> dict:
+        return {"bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(), "scale": self.scale}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.scale = state["scale"]
+        if state["bc_actor"] is not None:
+            self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False)
+            self.bc_actor.load_state_dict(state["bc_actor"])
