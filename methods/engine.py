@@ -386,7 +386,7 @@ class Engine:
         return result
 
     def evaluate_row(self, grid_step: int) -> None:
-        base_alone = grid_step == 0 and self.method.uses_base
+        base_alone = grid_step == 0 and self.method.base_at_step0
         result = self.evaluate(EVAL_BASE if base_alone else EVAL)
         extra = self.method.on_eval(result, grid_step, self.evaluate)
         c = self.count

@@ -163,6 +163,12 @@ class Method:
         return {}
 
     @property
+    def base_at_step0(self) -> bool:
+        """The step-0 evaluation is ``EVAL_BASE`` (the base alone): methods on a base, and FISH's
+        own nearest-neighbour base."""
+        return self.uses_base
+
+    @property
     def offline_ratio(self) -> float:
         return 0.0
 
@@ -342,7 +348,7 @@ class ResidualMethod(BasePolicyMethod):
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
              "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
-             "methods.plugins.rot")
+             "methods.plugins.rot", "methods.plugins.fish")
 _discovered = False
 
 

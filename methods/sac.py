@@ -170,6 +170,8 @@ class FixedStdActor(nn.Module):
         super().__init__()
         self.trunk = nn.Sequential(_mlp([in_dim, *hidden]), nn.ReLU())
         self.mean = nn.Linear(hidden[-1], out_dim)
+        nn.init.orthogonal_(self.mean.weight, gain=0.01)  # starts near a zero output, as the SAC actor
+        nn.init.zeros_(self.mean.bias)
         self.std, self.noise_clip = std, noise_clip
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,

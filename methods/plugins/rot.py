@@ -5,11 +5,8 @@ As the Policy Decorator paper runs it (methods_spec section 8), on states: no ba
 ``bc_updates`` updates of behaviour cloning on the demos before the first env step (so the
 step-0 evaluation is the BC actor), then a frozen copy of it, ``pi_BC``; DrQ-v2 updates
 (``run_defaults``: fixed-std 0.1 exploration, target noise clipped at 0.3, 3-step returns, no
-entropy). The env's success reward is not used: when a training episode ends, each of its
-transitions is rewarded -s * sum_j P_ij C_ij for the state it reached, with C the cosine cost
-between its z-scored observations and a demo's, P Sinkhorn's plan between them (POT,
-epsilon 0.01, ROT's fixed 100 iterations; in float64 exp(-C / 0.01) >= 1e-87 needs no log domain), against the demo whose total reward is largest, and s
-= 10 / |total| of the first episode (ROT's auto scale). The actor loss is
+entropy). The env's success reward is not used: each training episode is rewarded by optimal
+transport to the demos when it ends (``methods.ot_reward``). The actor loss is
 
     (1 - lambda) * -min Q(s, pi(s)) + bc_weight * lambda * -log N(a_demo; mu(s_demo), 0.1)
 
@@ -28,6 +25,7 @@ import numpy as np
 import torch
 
 from methods.method import EXPLORE, WARMUP, Method, register_method
+from methods.ot_reward import OTRewarder
 from tasks.errors import BenchError
 
 
@@ -81,14 +79,9 @@ class ROT(Method):
             dataset = type(dataset)(dataset.episodes[:cfg.num_demos], dataset.meta)
         self.demo_obs = torch.from_numpy(np.concatenate([e.observations for e in dataset.episodes])).float()
         self.demo_act = torch.from_numpy(np.concatenate([e.actions for e in dataset.episodes])).float().clamp(-1, 1)
-        stats = dataset.stats
-        self.obs_mean, self.obs_std = stats.obs_mean.astype(np.float64), np.maximum(stats.obs_std, 1e-6).astype(np.float64)
-        self.demo_frames = [self._features(np.concatenate([e.observations, e.final_observation[None]])
-                                           if e.final_observation is not None else e.observations)
-                            for e in dataset.episodes]
+        self.rewarder = OTRewarder(dataset, cfg.sinkhorn_epsilon, cfg.sinkhorn_iters, cfg.reward_scale)
         self.num_demos = dataset.num_episodes
         self.bc_actor = None  # the frozen BC actor, copied at the first online update
-        self.scale: float | None = cfg.reward_scale
         self._lambda = torch.zeros(())
 
     @property
@@ -126,48 +119,23 @@ class ROT(Method):
         self._lambda = lam
         return (1 - lam) * default + self.cfg.bc_weight * lam * self._demo_nll(agent, len(obs))
 
-    # ---- optimal-transport rewards --------------------------------------------------------------
-    def _features(self, obs: np.ndarray) -> np.ndarray:
-        return (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
-
-    def ot_rewards(self, frames: np.ndarray) -> np.ndarray:
-        """Per frame of an episode (its observations and the last next one): -sum_j P_ij C_ij
-        against the closest demo (unscaled)."""
-        import ot  # POT, only where rewards are computed
-
-        x = self._features(frames)
-        x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
-        best = None
-        for y in self.demo_frames:
-            y = y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-8)
-            cost = 1 - x @ y.T
-            plan = ot.sinkhorn(np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost,
-                               self.cfg.sinkhorn_epsilon, numItermax=self.cfg.sinkhorn_iters, warn=False)
-            rewards = -(plan * cost).sum(1)
-            if best is None or rewards.sum() > best.sum():
-                best = rewards
-        return best
-
     def relabel_episode(self, rows):
-        frames = torch.cat([rows["obs"], rows["next_obs"][-1:]]).numpy()
-        rewards = self.ot_rewards(frames)
-        if self.scale is None:  # ROT's auto scale, fixed by the first episode
-            self.scale = 10.0 / max(abs(float(rewards.sum())), 1e-8)
-        return {**rows, "reward": torch.from_numpy(self.scale * rewards[1:]).float()}  # the state each step reached
+        return self.rewarder.relabel(rows)
 
     # ---- bookkeeping ----------------------------------------------------------------------------
     def train_metrics(self) -> dict[str, float]:
-        return {"q_filter_lambda": float(self._lambda), "ot_reward_scale": float(self.scale or 0.0)}
+        return {"q_filter_lambda": float(self._lambda), "ot_reward_scale": float(self.rewarder.scale or 0.0)}
 
     def resolved(self) -> dict:
         return {"bc_updates": self.cfg.bc_updates, "bc_weight": self.cfg.bc_weight, "demos": self.num_demos,
                 "demo_steps": len(self.demo_obs)}
 
     def state_dict(self) -> dict:
-        return {"bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(), "scale": self.scale}
+        return {"bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(),
+                "scale": self.rewarder.scale}
 
     def load_state_dict(self, state: dict) -> None:
-        self.scale = state["scale"]
+        self.rewarder.scale = state["scale"]
         if state["bc_actor"] is not None:
             self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False)
             self.bc_actor.load_state_dict(state["bc_actor"])

@@ -12,6 +12,7 @@ import torch
 from bench.rundir import RunFiles
 from bench.training import build_engine, resolve
 from methods.sac import FixedStdActor, SACConfig
+from tasks.dataset import DemoDataset, Episode
 from tests.methods.test_online import TINY
 from tests.methods.test_rlpd import DOOR, record_door
 
@@ -57,13 +58,14 @@ def test_the_ot_reward_is_sinkhorns_cost_against_the_closest_demo(tmp_path):
     method = engine.method
     demo = dataset.episodes[0]
     frames = np.concatenate([demo.observations, demo.final_observation[None]])
-    own = method.ot_rewards(frames)
-    other = method.ot_rewards(frames + np.random.default_rng(0).normal(0, 1.0, frames.shape))
+    rewarder = method.rewarder
+    own = rewarder.frame_rewards(frames)
+    other = rewarder.frame_rewards(frames + np.random.default_rng(0).normal(0, 1.0, frames.shape))
     assert own.sum() > other.sum()  # a demo's own states are the cheapest to transport
     expected = None
     for e in dataset.episodes:  # by hand: cosine cost of z-scored frames, the demo of largest total
-        y = (np.concatenate([e.observations, e.final_observation[None]]) - method.obs_mean) / method.obs_std
-        x = (frames - method.obs_mean) / method.obs_std
+        y = (np.concatenate([e.observations, e.final_observation[None]]) - rewarder.obs_mean) / rewarder.obs_std
+        x = (frames - rewarder.obs_mean) / rewarder.obs_std
         x, y = x / np.linalg.norm(x, axis=1, keepdims=True), y / np.linalg.norm(y, axis=1, keepdims=True)
         cost = 1 - x @ y.T
         rewards = -(sinkhorn_by_hand(cost, 0.01, 100) * cost).sum(1)
@@ -94,7 +96,10 @@ def test_the_q_filter_weighs_bc_by_where_the_critic_prefers_the_bc_actor(tmp_pat
 
 
 def test_rot_clones_first_rewards_episodes_by_transport_and_resumes_exactly(tmp_path):
-    dataset, _ = record_door()
+    recorded, _ = record_door()
+    # actions a function of the state, so that cloning them can succeed
+    dataset = DemoDataset([Episode(e.observations, np.tanh(3 * e.observations[:, :28]), e.rewards,
+                                   final_observation=e.final_observation) for e in recorded.episodes])
     config = resolve(DOOR, "rot", None, overrides=TINY)
     assert config.sac.fixed_std == 0.1 and config.sac.n_step == 3 and not config.sac.entropy_backup
     whole = rot_engine(tmp_path / "whole", dataset)
@@ -109,7 +114,7 @@ def test_rot_clones_first_rewards_episodes_by_transport_and_resumes_exactly(tmp_
     rewards = whole.buffer.data["reward"][:len(whole.buffer)]
     assert (rewards <= 0).all() and not torch.isin(rewards, torch.tensor([0.0, -1.0])).all()  # transport, not success
     assert len(whole.buffer) == whole.count.decisions  # every held episode stored once, cut ones too
-    assert whole.method.scale > 0 and math.isfinite(whole.method.scale)
+    assert whole.method.rewarder.scale > 0 and math.isfinite(whole.method.rewarder.scale)
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
     part = rot_engine(tmp_path / "part", dataset, steps=400)
