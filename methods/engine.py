@@ -145,7 +145,7 @@ class Engine:
             torch.set_num_threads(cfg.threads)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
-                              method.critic_action_dim) if method.learns else None
+                              method.critic_action_dim, actor=method.make_actor(sac)) if method.learns else None
         method.agent = self.agent
         self.buffer = None
         if method.learns:

@@ -42,7 +42,8 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 
 Sizes the engine builds networks and buffer from: ``actor_in_dim``, ``actor_out_dim``,
 ``critic_action_dim`` and ``extra_fields()`` (``{name: width}`` of the extras ``act`` and
-``after_decision`` return).
+``after_decision`` return); ``make_actor(sac_cfg)`` may supply the actor itself (fine-tuning the
+base: ``sac_finetune``).
 
 Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
 evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
@@ -161,6 +162,11 @@ class Method:
 
     def extra_fields(self) -> dict[str, int]:
         return {}
+
+    def make_actor(self, sac_cfg):
+        """The actor network, if not the engine's default (``SquashedGaussianActor``): called as
+        ``actor(x, generator, deterministic=False, clip_noise=False) -> (action, log_prob)``."""
+        return None
 
     @property
     def base_at_step0(self) -> bool:
@@ -348,7 +354,7 @@ class ResidualMethod(BasePolicyMethod):
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
              "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
-             "methods.plugins.rot", "methods.plugins.fish")
+             "methods.plugins.rot", "methods.plugins.fish", "methods.plugins.sac_finetune")
 _discovered = False
 
 

@@ -224,10 +224,13 @@ class SACAgent(nn.Module):
     """Actor, critic ensemble, targets, entropy coefficient and their optimisers."""
 
     def __init__(self, cfg: SACConfig, actor_in: int, actor_out: int, critic_obs: int, critic_act: int,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", actor: nn.Module | None = None):
+        """``actor``: a method's own actor (same call as ``SquashedGaussianActor``), else the default."""
         super().__init__()
         self.cfg = cfg
-        if cfg.fixed_std is None:
+        if actor is not None:
+            self.actor = actor
+        elif cfg.fixed_std is None:
             self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
         else:
             self.actor = FixedStdActor(actor_in, actor_out, cfg.hidden, cfg.fixed_std, cfg.noise_clip)
@@ -238,7 +241,7 @@ class SACAgent(nn.Module):
         self.log_entropy_coef = nn.Parameter(torch.tensor(math.log(cfg.init_entropy_coef)))
         self.target_entropy = float(-actor_out if cfg.target_entropy is None else cfg.target_entropy)
         self.to(device)
-        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.actor_optim = torch.optim.Adam([p for p in self.actor.parameters() if p.requires_grad], lr=cfg.actor_lr)
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         entropy_lr = cfg.critic_lr if cfg.entropy_lr is None else cfg.entropy_lr
         self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=entropy_lr)

@@ -179,6 +179,14 @@ class FrozenPolicy:
         history = self._peek_history(self._check(next_obs), torch.ones(self.num_envs, dtype=torch.bool))
         return self.norm.unaction(self._predict(history[rows], self.peek_generator))
 
+    def window(self) -> torch.Tensor:
+        """(N, history, obs_dim): every env's normalised observation window, as last acted on."""
+        return self._history.clone()
+
+    def peek_window(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """(N, history, obs_dim): the windows ``act(next_obs)`` would act on, episodes going on."""
+        return self._peek_history(self._check(next_obs), torch.ones(self.num_envs, dtype=torch.bool))
+
     def _peek_history(self, next_obs: torch.Tensor, continuing: torch.Tensor) -> torch.Tensor:
         saved_fresh = self._fresh.clone()
         self._fresh |= ~continuing
