@@ -10,12 +10,77 @@ own per-step record, else from the task's test on observations (``TaskSpec.succe
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
+from methods.method import Method
 from tasks.dataset import DemoDataset
 from tasks.errors import BenchError
 from tasks.registry import TaskSpec
+
+
+@dataclass
+class DemoOptions:
+    """Args:
+    num_demos: demonstrations used (None: all of a file; generated demos: as many as base training
+        uses, 100 for the quick profile).
+    """
+
+    num_demos: int | None = None
+
+    def __post_init__(self):
+        if self.num_demos is not None and self.num_demos < 1:
+            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+
+
+@dataclass
+class OfflineOptions(DemoOptions):
+    """Args:
+    offline_ratio: share of each (online) update batch drawn from the demonstrations (RLPD and
+        Cal-QL: 0.5).
+    """
+
+    offline_ratio: float = 0.5
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 < self.offline_ratio < 1:
+            raise ValueError(f"offline_ratio must be in (0, 1), got {self.offline_ratio}")
+
+
+def method_demos(method: Method) -> DemoDataset:
+    """The demonstrations ``method`` learns from: its context's, the first ``cfg.num_demos``."""
+    ctx, num = method.ctx, method.cfg.num_demos
+    if ctx.demos is None:
+        raise BenchError(f"{method.name} needs demonstrations, and this run has no demo source")
+    dataset = ctx.demos(num)
+    if num is not None:
+        if num > dataset.num_episodes:
+            raise BenchError(f"method.num_demos={num} but the demonstrations hold {dataset.num_episodes} episodes")
+        dataset = DemoDataset(dataset.episodes[:num], dataset.meta)
+    return dataset
+
+
+class OfflineMethod(Method):
+    """A method without a base that mixes the task's demos, as transitions, into its batches
+    (``cfg``: ``OfflineOptions``); RLPD and Cal-QL."""
+
+    def __init__(self, cfg: OfflineOptions, ctx):
+        super().__init__(cfg, ctx)
+        if ctx.demos is None:
+            raise BenchError(f"{self.name} needs demonstrations, and this run has no demo source")
+        self.demo_summary: dict = {}
+
+    @property
+    def offline_ratio(self) -> float:
+        return self.cfg.offline_ratio
+
+    def offline_transitions(self):
+        episodes = demo_transitions(method_demos(self), self.spec)
+        self.demo_summary = summary(episodes)
+        return episodes
 
 
 def demo_transitions(dataset: DemoDataset, spec: TaskSpec) -> list[dict[str, torch.Tensor]]:

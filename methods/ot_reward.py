@@ -11,10 +11,33 @@ with the demos' statistics (a state-based stand-in for the papers' frozen image 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
+from methods.offline import DemoOptions
 from tasks.dataset import DemoDataset
+
+
+@dataclass
+class OTOptions(DemoOptions):
+    """Args:
+    sinkhorn_epsilon: entropic regularisation of the transport plan (ROT, FISH: 0.01).
+    sinkhorn_iters: Sinkhorn iterations (ROT, FISH: 100).
+    reward_scale: s in r = -s * cost (None: 10 / |total| of the first episode, ROT's auto scale).
+    """
+
+    sinkhorn_epsilon: float = 0.01
+    sinkhorn_iters: int = 100
+    reward_scale: float | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.sinkhorn_epsilon <= 0 or self.sinkhorn_iters < 1:
+            raise ValueError("sinkhorn_epsilon must be > 0 and sinkhorn_iters >= 1")
+        if self.reward_scale is not None and self.reward_scale <= 0:
+            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
 
 
 class OTRewarder:

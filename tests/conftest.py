@@ -43,3 +43,16 @@ def stackcube_demos():
     from tasks.demos import obtain
 
     return obtain("maniskill/StackCube", num=3, workers=2, progress=False)
+
+
+def extended_weights(make, part: int, full: int):
+    """The agent's weights after an engine run to ``part`` env steps and then, from its final
+    checkpoint, to ``full``: equal to an uninterrupted ``full`` run's if resuming is exact.
+    ``make(steps)`` builds an engine on one run directory."""
+    import torch
+
+    for steps in (part, full):
+        engine = make(steps)
+        engine.run()
+        engine.close()
+    return torch.cat([p.detach().flatten() for p in engine.agent.parameters()])

@@ -23,13 +23,12 @@ from dataclasses import dataclass
 
 import torch
 
-from methods.method import EXPLORE, WARMUP, Method, register_method
-from methods.offline import demo_transitions, summary
-from tasks.errors import BenchError
+from methods.method import EXPLORE, WARMUP, register_method
+from methods.offline import OfflineMethod, OfflineOptions
 
 
 @dataclass
-class CalQLOptions:
+class CalQLOptions(OfflineOptions):
     """Args:
     pretrain_updates: offline updates before the first env step (Cal-QL on Adroit: 20 x 1000).
     cql_alpha: weight of the conservative term (Cal-QL on Adroit: 1).
@@ -37,59 +36,31 @@ class CalQLOptions:
     calibrated: clamp the policy's values in the term from below by the return to go (Cal-QL);
         off: plain CQL.
     offline_ratio: share of each online update batch drawn from the demos (Cal-QL: 0.5).
-    num_demos: demonstrations used (None: all of a file; generated demos: as many as base training
-        uses, 100 for the quick profile).
     """
 
     pretrain_updates: int = 20_000
     cql_alpha: float = 1.0
     cql_samples: int = 10
     calibrated: bool = True
-    offline_ratio: float = 0.5
-    num_demos: int | None = None
 
     def __post_init__(self):
+        super().__post_init__()
         if self.pretrain_updates < 1 or self.cql_samples < 1:
             raise ValueError("pretrain_updates and cql_samples must be >= 1")
         if self.cql_alpha < 0:
             raise ValueError(f"cql_alpha must be >= 0, got {self.cql_alpha}")
-        if not 0 < self.offline_ratio < 1:
-            raise ValueError(f"offline_ratio must be in (0, 1), got {self.offline_ratio}")
-        if self.num_demos is not None and self.num_demos < 1:
-            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
 
 
 @register_method
-class CalQL(Method):
+class CalQL(OfflineMethod):
     name = "calql"
     description = "Cal-QL: calibrated conservative offline pretraining on the demos, then online SAC"
     Config = CalQLOptions
     run_defaults = ("sac.target_samples=10", "sac.entropy_backup=False")
 
-    def __init__(self, cfg: CalQLOptions, ctx):
-        super().__init__(cfg, ctx)
-        if ctx.demos is None:
-            raise BenchError("calql needs demonstrations, and this run has no demo source")
-        self._demo_summary: dict = {}
-
-    @property
-    def offline_ratio(self) -> float:
-        return self.cfg.offline_ratio
-
     @property
     def pretrain_updates(self) -> int:
         return self.cfg.pretrain_updates
-
-    def offline_transitions(self):
-        dataset = self.ctx.demos(self.cfg.num_demos)
-        if self.cfg.num_demos is not None:
-            if self.cfg.num_demos > dataset.num_episodes:
-                raise BenchError(f"method.num_demos={self.cfg.num_demos} but the demonstrations hold "
-                                 f"{dataset.num_episodes} episodes")
-            dataset = type(dataset)(dataset.episodes[:self.cfg.num_demos], dataset.meta)
-        episodes = demo_transitions(dataset, self.spec)
-        self._demo_summary = summary(episodes)
-        return episodes
 
     def act(self, obs, mode, step):
         return super().act(obs, EXPLORE if mode == WARMUP else mode, step)  # explore from the pretrained actor
@@ -116,4 +87,4 @@ class CalQL(Method):
 
     def resolved(self) -> dict:
         return {"pretrain_updates": self.cfg.pretrain_updates, "offline_ratio": self.cfg.offline_ratio,
-                "demos": self._demo_summary}
+                "demos": self.demo_summary}

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from methods.method import EVAL_BASE, ActOut, Method, register_method
-from methods.ot_reward import OTRewarder
-from tasks.errors import BenchError
+from methods.offline import method_demos
+from methods.ot_reward import OTOptions, OTRewarder
 
 
 class NearestNeighbourBase:
@@ -57,14 +57,11 @@ class NearestNeighbourBase:
 
 
 @dataclass
-class FISHOptions:
+class FISHOptions(OTOptions):
     """Args:
     offset_scale: the offset's bound around the base action (FISH: 0.2).
     memory: recent choices the anti-repeat rule looks at (FISH: 3).
     tolerance: times a demo frame may appear among them and still be chosen (FISH: 1).
-    sinkhorn_epsilon: entropic regularisation of the transport plan (0.01).
-    sinkhorn_iters: Sinkhorn iterations (100).
-    reward_scale: s in r = -s * cost (None: 10 / |total| of the first episode).
     num_demos: demonstrations used (FISH: 1-2; None: all of a file, or as many generated demos as
         base training uses).
     """
@@ -72,20 +69,11 @@ class FISHOptions:
     offset_scale: float = 0.2
     memory: int = 3
     tolerance: int = 1
-    sinkhorn_epsilon: float = 0.01
-    sinkhorn_iters: int = 100
-    reward_scale: float | None = None
-    num_demos: int | None = None
 
     def __post_init__(self):
+        super().__post_init__()
         if self.offset_scale <= 0 or self.memory < 1 or self.tolerance < 0:
             raise ValueError("offset_scale must be > 0, memory >= 1 and tolerance >= 0")
-        if self.sinkhorn_epsilon <= 0 or self.sinkhorn_iters < 1:
-            raise ValueError("sinkhorn_epsilon must be > 0 and sinkhorn_iters >= 1")
-        if self.reward_scale is not None and self.reward_scale <= 0:
-            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
-        if self.num_demos is not None and self.num_demos < 1:
-            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
 
 
 @register_method
@@ -98,14 +86,7 @@ class FISH(Method):
 
     def __init__(self, cfg: FISHOptions, ctx):
         super().__init__(cfg, ctx)
-        if ctx.demos is None:
-            raise BenchError("fish needs demonstrations, and this run has no demo source")
-        dataset = ctx.demos(cfg.num_demos)
-        if cfg.num_demos is not None:
-            if cfg.num_demos > dataset.num_episodes:
-                raise BenchError(f"method.num_demos={cfg.num_demos} but the demonstrations hold "
-                                 f"{dataset.num_episodes} episodes")
-            dataset = type(dataset)(dataset.episodes[:cfg.num_demos], dataset.meta)
+        dataset = method_demos(self)
         obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float32)
         actions = np.concatenate([e.actions for e in dataset.episodes]).astype(np.float32)
         self.vinn = NearestNeighbourBase(obs, actions, ctx.num_envs, cfg.memory, cfg.tolerance)

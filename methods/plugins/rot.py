@@ -25,38 +25,24 @@ import numpy as np
 import torch
 
 from methods.method import EXPLORE, WARMUP, Method, register_method
-from methods.ot_reward import OTRewarder
-from tasks.errors import BenchError
+from methods.offline import method_demos
+from methods.ot_reward import OTOptions, OTRewarder
 
 
 @dataclass
-class ROTOptions:
+class ROTOptions(OTOptions):
     """Args:
     bc_updates: behaviour-cloning updates of the actor before the first env step (ROT's BC actor).
     bc_weight: weight of the BC term in the actor loss (ROT: 0.03).
-    sinkhorn_epsilon: entropic regularisation of the transport plan (ROT: 0.01).
-    sinkhorn_iters: Sinkhorn iterations (ROT: 100).
-    reward_scale: s in r = -s * cost (None: 10 / |total| of the first episode, ROT's auto scale).
-    num_demos: demonstrations used (None: all of a file; generated demos: as many as base training
-        uses, 100 for the quick profile).
     """
 
     bc_updates: int = 5000
     bc_weight: float = 0.03
-    sinkhorn_epsilon: float = 0.01
-    sinkhorn_iters: int = 100
-    reward_scale: float | None = None
-    num_demos: int | None = None
 
     def __post_init__(self):
-        if self.bc_updates < 1 or self.sinkhorn_iters < 1:
-            raise ValueError("bc_updates and sinkhorn_iters must be >= 1")
-        if self.bc_weight < 0 or self.sinkhorn_epsilon <= 0:
-            raise ValueError("bc_weight must be >= 0 and sinkhorn_epsilon > 0")
-        if self.reward_scale is not None and self.reward_scale <= 0:
-            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
-        if self.num_demos is not None and self.num_demos < 1:
-            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+        super().__post_init__()
+        if self.bc_updates < 1 or self.bc_weight < 0:
+            raise ValueError("bc_updates must be >= 1 and bc_weight >= 0")
 
 
 @register_method
@@ -69,14 +55,7 @@ class ROT(Method):
 
     def __init__(self, cfg: ROTOptions, ctx):
         super().__init__(cfg, ctx)
-        if ctx.demos is None:
-            raise BenchError("rot needs demonstrations, and this run has no demo source")
-        dataset = ctx.demos(cfg.num_demos)
-        if cfg.num_demos is not None:
-            if cfg.num_demos > dataset.num_episodes:
-                raise BenchError(f"method.num_demos={cfg.num_demos} but the demonstrations hold "
-                                 f"{dataset.num_episodes} episodes")
-            dataset = type(dataset)(dataset.episodes[:cfg.num_demos], dataset.meta)
+        dataset = method_demos(self)
         self.demo_obs = torch.from_numpy(np.concatenate([e.observations for e in dataset.episodes])).float()
         self.demo_act = torch.from_numpy(np.concatenate([e.actions for e in dataset.episodes])).float().clamp(-1, 1)
         self.rewarder = OTRewarder(dataset, cfg.sinkhorn_epsilon, cfg.sinkhorn_iters, cfg.reward_scale)

@@ -12,6 +12,7 @@ from bench.rundir import RunFiles
 from bench.training import build_engine, resolve
 from methods.offline import mc_returns
 from methods.sac import SACAgent, SACConfig
+from tests.conftest import extended_weights
 from tests.methods.test_online import TINY
 from tests.methods.test_rlpd import DOOR, record_door
 
@@ -105,11 +106,5 @@ def test_the_offline_phase_runs_first_is_evaluated_at_step_0_and_is_not_repeated
     assert whole.count.updates > 24 and whole.count.pretrained
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
-    part = calql_engine(tmp_path / "part", dataset, steps=400)
-    part.run()
-    part.close()
-    resumed = calql_engine(tmp_path / "part", dataset)
-    resumed.run()
-    assert resumed.eval_rows[0]["updates"] == 24
-    resumed.close()
-    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    assert torch.equal(extended_weights(lambda steps: calql_engine(tmp_path / "part", dataset, steps=steps), 400, 800),
+                       weights)  # the offline phase is not repeated

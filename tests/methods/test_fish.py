@@ -10,6 +10,7 @@ from bench.rundir import RunFiles
 from bench.training import build_engine, resolve
 from methods.method import EXPLORE
 from methods.plugins.fish import NearestNeighbourBase
+from tests.conftest import extended_weights
 from tests.methods.test_online import TINY
 from tests.methods.test_rlpd import DOOR, record_door
 
@@ -57,13 +58,7 @@ def test_fish_acts_as_vinn_plus_a_bounded_offset_and_resumes_exactly(tmp_path):
     assert torch.all(rows["reward"][:n] <= 0) and not torch.isin(rows["reward"][:n], torch.tensor([0.0, -1.0])).all()
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
-    part = fish_engine(tmp_path / "part", dataset, steps=400)
-    part.run()
-    part.close()
-    resumed = fish_engine(tmp_path / "part", dataset)
-    resumed.run()
-    resumed.close()
-    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    assert torch.equal(extended_weights(lambda steps: fish_engine(tmp_path / "part", dataset, steps), 400, 800), weights)
 
 
 def _demo_arrays(dataset):

@@ -14,6 +14,7 @@ from tasks.adroit import _register
 from tasks.dataset import DemoDataset, Episode
 from tasks.errors import BenchError
 from tasks.registry import get_task
+from tests.conftest import extended_weights
 from tests.methods.test_online import TINY
 
 DOOR = "adroit/Door"
@@ -109,13 +110,8 @@ def test_rlpd_draws_half_of_every_batch_from_the_demos_and_resumes_exactly(tmp_p
     assert all(from_demos[half:]) and not any(from_demos[:half])
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
-    part = rlpd_engine(tmp_path / "part", dataset, steps=800)
-    part.run()
-    part.close()
-    resumed = rlpd_engine(tmp_path / "part", dataset)
-    resumed.run()
-    resumed.close()
-    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    assert torch.equal(extended_weights(lambda steps: rlpd_engine(tmp_path / "part", dataset, steps=steps), 800, 1200),
+                       weights)
 
 
 def test_offline_rows_get_the_same_n_step_returns_as_online_ones(tmp_path):

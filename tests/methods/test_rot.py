@@ -13,6 +13,7 @@ from bench.rundir import RunFiles
 from bench.training import build_engine, resolve
 from methods.sac import FixedStdActor, SACConfig
 from tasks.dataset import DemoDataset, Episode
+from tests.conftest import extended_weights
 from tests.methods.test_online import TINY
 from tests.methods.test_rlpd import DOOR, record_door
 
@@ -117,10 +118,5 @@ def test_rot_clones_first_rewards_episodes_by_transport_and_resumes_exactly(tmp_
     assert whole.method.rewarder.scale > 0 and math.isfinite(whole.method.rewarder.scale)
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
-    part = rot_engine(tmp_path / "part", dataset, steps=400)
-    part.run()
-    part.close()
-    resumed = rot_engine(tmp_path / "part", dataset)
-    resumed.run()
-    resumed.close()
-    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    assert torch.equal(extended_weights(lambda steps: rot_engine(tmp_path / "part", dataset, steps=steps), 400, 800),
+                       weights)

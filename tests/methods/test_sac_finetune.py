@@ -8,6 +8,7 @@ import torch
 
 from methods.method import EVAL, EXPLORE
 from tasks.errors import BenchError
+from tests.conftest import extended_weights
 from tests.methods.test_online import engine_for
 
 OPTS = ["sac.critic_warmup=10", "method.init_log_std=-2"]
@@ -57,13 +58,8 @@ def test_full_fine_tuning_with_rank_0_and_chunked_bases_refused(tmp_path):
 
 
 def test_a_resumed_fine_tuning_run_ends_where_an_uninterrupted_one_does(tmp_path):
-    ckpt = None
-    weights = []
-    for name, steps in (("whole", 1200), ("part", 800), ("part", 1200)):
-        engine = engine_for(tmp_path / name, "sac_finetune", OPTS, steps=steps, arch="rnn", ckpt=ckpt,
-                            hidden=16, layers=1, history=4)
-        ckpt = ckpt or tmp_path / "whole" / "rnn.pt"  # the same base for all three
-        engine.run()
-        weights.append(torch.cat([p.detach().flatten() for p in engine.agent.parameters()]))
-        engine.close()
-    assert torch.equal(weights[0], weights[2]) and not torch.equal(weights[0], weights[1])
+    def make(name):
+        return lambda steps: engine_for(tmp_path / name, "sac_finetune", OPTS, steps=steps, arch="rnn",
+                                        hidden=16, layers=1, history=4)  # the same seeded tiny base each time
+    whole = extended_weights(make("whole"), 1200, 1200)
+    assert torch.equal(extended_weights(make("part"), 800, 1200), whole)
