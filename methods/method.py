@@ -17,6 +17,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``relabels_episodes`` | hold each training episode's rows until it ends and pass them through ``relabel_episode`` |
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
+| ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
 
 **Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
 is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task's demonstrations)
@@ -34,7 +35,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
 | ``pretrain_update(agent, batch, generator)`` | each update of the offline phase (``pretrain_updates``); ``batch`` is offline rows or None | dict of loss tensors (default: a SAC update on ``batch``; ROT: behaviour cloning) |
 | ``relabel_episode(rows)`` | with ``relabels_episodes``, once per finished or cut training episode, before it is stored | its rows, e.g. with new rewards (ROT's optimal-transport reward) |
-| ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
+| ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` or ``pretrain_updates`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
 | ``on_eval(result, step, evaluate)`` | after each reported evaluation; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum) | dict of extra row values |
 | ``train_metrics()`` | each training-log row | dict of floats |
 | ``resolved()`` | once, recorded in run.json | the option values actually used (defaults looked up) |
@@ -47,7 +48,8 @@ base: ``sac_finetune``).
 
 Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
 evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
-the base action at s and s' once per decision. Register with ``@register_method``; external
+the base action at s and s' once per decision; methods mixing demos into their batches subclass
+``methods.offline.OfflineMethod``. Register with ``@register_method``; external
 packages register through the ``bench.methods`` entry-point group, and ``load_plugin(path)``
 imports a user's file.
 """
