@@ -6,6 +6,10 @@
 
     python benchmarks/throughput.py --task adroit/Door --base bet --steps 4000 --threads 2
     python benchmarks/throughput.py --task maniskill/StackCube --base bet --no-sb3
+    python benchmarks/throughput.py --task adroit/Pen --method rlpd --demos pen_expert_25.npz --no-sb3
+
+``--method`` measures another method's loop (``--set`` adds its overrides); the physical limit is
+Policy Decorator's alone, so other methods print only their own rate.
 
 Env-steps/s are measured after learning starts (updates running), not counting evaluation.
 """
@@ -24,15 +28,16 @@ import torch
 NETS = dict(hidden="[256,256,256]", batch=1024, training_freq=64, utd=0.25)
 
 
-def ours(task: str, base: str, warm: int, steps: int, threads: int, base_ckpt: str | None, demos: str | None) -> dict:
+def ours(task: str, base: str, warm: int, steps: int, threads: int, base_ckpt: str | None, demos: str | None,
+         method: str = "policy_decorator", extra: tuple[str, ...] = ()) -> dict:
     from bench.training import train_online
 
     out = Path(tempfile.mkdtemp()) / "run"
     sets = [f"sac.hidden={NETS['hidden']}", f"sac.batch_size={NETS['batch']}", f"sac.training_freq={NETS['training_freq']}",
             f"sac.utd={NETS['utd']}", f"sac.learning_starts={warm}", "engine.num_envs=4", f"engine.threads={threads}",
             f"engine.eval_every={warm + steps}", "engine.eval_episodes=1", "engine.eval_envs=1",
-            f"engine.checkpoint_every={10 * (warm + steps)}", f"engine.log_every={warm}"]
-    summary = train_online(task, "policy_decorator", base, steps=warm + steps, overrides=sets, out=out,
+            f"engine.checkpoint_every={10 * (warm + steps)}", f"engine.log_every={warm}", *extra]
+    summary = train_online(task, method, base, steps=warm + steps, overrides=sets, out=out,
                            base_checkpoint=base_ckpt, demos=demos, progress=False)
     rows = [r.split(",") for r in (out / "train.csv").read_text().splitlines()[1:]]
     at = {}
@@ -141,8 +146,21 @@ def main() -> None:
     parser.add_argument("--no-sb3", action="store_true")
     parser.add_argument("--only-sb3", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--method", default="policy_decorator")
+    parser.add_argument("--set", action="append", default=[], help="extra overrides for --method")
     args = parser.parse_args()
-    result = {"task": args.task, "base": args.base, "threads": args.threads, **NETS}
+    from bench.training import cpu_model
+
+    result = {"task": args.task, "base": args.base, "threads": args.threads, "method": args.method,
+              "cpu": cpu_model(), **NETS}
+    print("cpu:", result["cpu"], flush=True)
+    if args.method != "policy_decorator":
+        result["ours"] = ours(args.task, args.base, args.warm, args.steps, args.threads, args.base_ckpt, args.demos,
+                              args.method, tuple(args.set))
+        ours_info = result["ours"]
+        print(f"{args.method}: {ours_info['env_steps_per_s']:.1f} env-steps/s after learning starts, "
+              f"{json.dumps(ours_info['seconds_per_env_step'])} s per env step", flush=True)
+        return
     if not args.only_sb3:
         result["limit"] = limit(args.task, args.base, args.threads, args.base_ckpt, args.demos)
         print("limit:", json.dumps(result["limit"]), flush=True)
