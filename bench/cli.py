@@ -343,7 +343,8 @@ def cmd_table(args) -> int:
     if args.curves:
         print(render_curves(curves(table, metric=args.metric), args.format), end="")
     else:
-        print(render(summary(table, metric=args.metric, threshold=args.threshold), args.format, args.threshold), end="")
+        print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last), args.format,
+                     args.threshold), end="")
     return 0
 
 
@@ -491,6 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
     p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
+    p.add_argument("--last", type=int, default=1,
+                   help="a run's final value is the mean of its last K evaluations (default 1: the final one)")
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("quickstart", help="the default job: a Pen base trained, then improved by Policy Decorator")

@@ -10,19 +10,25 @@ import numpy as np
 import pandas as pd
 
 from bench.results import align, variant_order
+from tasks.errors import BenchError
 
 FORMATS = ("markdown", "latex", "csv", "json")
 
 
-def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float = 0.8, warn=print) -> pd.DataFrame:
-    """One row per (task, method, variant) from the aligned curves of ``metric``."""
+def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float = 0.8, warn=print,
+            last: int = 1) -> pd.DataFrame:
+    """One row per (task, method, variant) from the aligned curves of ``metric``; a run's final
+    value is the mean of its ``last`` evaluations (1: the final one; more smooths one
+    evaluation's noise, as the final performance of RL papers often is)."""
+    if last < 1:
+        raise BenchError(f"--last must be >= 1, got {last}")
     curves = align(table, metric, warn=warn)
     rows = []
     for (task, method, variant), cell in curves.groupby(level=["task", "method", "variant"]):
         cell = cell.dropna(axis=1, how="all")
         steps = np.asarray(cell.columns, dtype=float)
         values = cell.to_numpy(dtype=float)
-        final = values[:, -1]
+        final = values[:, -min(last, values.shape[1]):].mean(1)
         span = steps[-1] - steps[0]
         auc = np.trapz(values, steps, axis=1) / span if span > 0 else values[:, 0]
         reach = [steps[np.argmax(v >= threshold)] if (v >= threshold).any() else np.nan for v in values]
@@ -31,7 +37,8 @@ def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float 
                      "final_std": float(final.std()), "best": float(values.max(1).mean()),
                      "auc": float(auc.mean()), f"steps_to_{threshold:g}": float(np.nanmedian(reach))
                      if not np.isnan(reach).all() else None,
-                     "reached": int(np.sum(~np.isnan(reach))), "last_step": int(steps[-1])})
+                     "reached": int(np.sum(~np.isnan(reach))), "last_step": int(steps[-1]),
+                     "final_of": min(last, values.shape[1])})
     rows.sort(key=lambda r: (r["task"], r["method"], variant_order(r["variant"])))
     return pd.DataFrame(rows)
 
@@ -61,6 +68,11 @@ def render_curves(frame: pd.DataFrame, fmt: str) -> str:
     return _markdown(pretty) if fmt == "markdown" else pretty.to_latex(index=False, escape=True)
 
 
+def final_label(frame: pd.DataFrame) -> str:
+    last = int(frame.final_of.max()) if len(frame) else 1
+    return "base -> final" if last == 1 else f"base -> mean of last {last}"
+
+
 def _markdown(pretty: pd.DataFrame) -> str:
     header = "| " + " | ".join(pretty.columns) + " |"
     sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
@@ -76,7 +88,7 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     reach = f"steps_to_{threshold:g}"
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant,
-        "base -> final": [f"{b:.2f} -> {m:.2f} ± {s:.2f}" for b, m, s in zip(frame.base, frame.final_mean, frame.final_std)],
+        final_label(frame): [f"{b:.2f} -> {m:.2f} ± {s:.2f}" for b, m, s in zip(frame.base, frame.final_mean, frame.final_std)],
         "n": frame.seeds, "best": frame.best.map("{:.2f}".format), "AUC": frame.auc.map("{:.2f}".format),
         f"steps to {threshold:g}": [f"{v:,.0f} ({r}/{n})" if v == v and v is not None else f"never (0/{n})"
                                     for v, r, n in zip(frame[reach], frame.reached, frame.seeds)],

@@ -140,6 +140,18 @@ def test_tables_contain_the_known_numbers(tmp_path):
     assert render(frame, "csv").splitlines()[0].startswith("task,method,variant,seeds")
 
 
+def test_the_final_value_can_be_the_mean_of_the_last_evaluations(tmp_path):
+    curves = _synthetic(tmp_path)
+    frame = summary(load_results(tmp_path), last=2)
+    row = frame[(frame.task == "adroit/Door") & (frame.method == "residual_rl")].iloc[0]
+    lasts = [np.mean(curves[("adroit/Door", "residual_rl", s)][-2:]) for s in range(3)]
+    assert row.final_mean == pytest.approx(np.mean(lasts)) and row.final_std == pytest.approx(np.std(lasts))
+    assert "base -> mean of last 2" in render(frame, "markdown").splitlines()[0]
+    assert summary(load_results(tmp_path), last=99).iloc[0].final_of == 4  # at most every evaluation
+    with pytest.raises(BenchError, match="--last"):
+        summary(load_results(tmp_path), last=0)
+
+
 def test_curve_table_is_the_seed_mean_at_every_evaluation(tmp_path):
     curves = _synthetic(tmp_path)
     frame = curve_table(load_results(tmp_path))
