@@ -8,6 +8,12 @@ over the chunk and shifted by ``reward_shift``: sparse success {0, 1} becomes {-
 observation), and after every ``training_freq`` decisions runs ``training_freq * utd`` SAC
 updates once learning starts.
 
+Methods that learn from demonstrations add three things (``methods.method``): offline rows kept
+in a second buffer and mixed into every batch (``offline_ratio``, RLPD), an offline phase of
+``pretrain_updates`` before the first env step (Cal-QL, ROT's behaviour cloning), and episodes
+held until they end and relabelled before they are stored (``relabels_episodes``, ROT and FISH's
+transport rewards).
+
 Evaluation follows one protocol (``methods.evaluation``): fixed seeds, exactly E episodes, the
 deterministic policy; at step 0 the base alone, then every ``eval_every`` env steps and at the
 end. Metrics are tidy rows handed to a ``RunStore`` (bench writes them to the run directory;
