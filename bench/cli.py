@@ -158,7 +158,10 @@ def cmd_train(args) -> int:
                            steps=args.steps, overrides=args.set, out=args.out, base_checkpoint=args.base_ckpt,
                            demos=args.demos, plugins=args.plugin, force=args.force)
     if args.json:
-        _emit_json({"task": args.task, "method": args.method, "base": args.base, "seed": args.seed, **summary})
+        from methods.method import get_method
+
+        base = args.base if get_method(args.method).uses_base else None  # as run.json records it
+        _emit_json({"task": args.task, "method": args.method, "base": base, "seed": args.seed, **summary})
     elif summary["status"] == "done":
         note = " (already done)" if summary.get("skipped") else ""
         print(f"{args.task} {args.method} seed {args.seed}: success {summary['base_success']:.2f} at step 0 -> "
