@@ -27,6 +27,7 @@ import torch
 from methods.method import EXPLORE, WARMUP, Method, register_method
 from methods.offline import method_demos
 from methods.ot_reward import OTOptions, OTRewarder
+from tasks.errors import BenchError
 
 
 @dataclass
@@ -66,6 +67,11 @@ class ROT(Method):
     @property
     def pretrain_updates(self) -> int:
         return self.cfg.bc_updates
+
+    def make_actor(self, sac_cfg):
+        if sac_cfg.fixed_std is None:  # its BC term is the likelihood under that fixed std
+            raise BenchError("rot needs a fixed-std actor: keep sac.fixed_std set (its default 0.1)")
+        return None
 
     def act(self, obs, mode, step):
         return super().act(obs, EXPLORE if mode == WARMUP else mode, step)  # explore from the BC actor

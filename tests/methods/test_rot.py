@@ -13,6 +13,7 @@ from bench.rundir import RunFiles
 from bench.training import build_engine, resolve
 from methods.sac import FixedStdActor, SACConfig
 from tasks.dataset import DemoDataset, Episode
+from tasks.errors import BenchError
 from tests.conftest import extended_weights
 from tests.methods.test_online import TINY
 from tests.methods.test_rlpd import DOOR, record_door
@@ -103,6 +104,8 @@ def test_rot_clones_first_rewards_episodes_by_transport_and_resumes_exactly(tmp_
                                    final_observation=e.final_observation) for e in recorded.episodes])
     config = resolve(DOOR, "rot", None, overrides=TINY)
     assert config.sac.fixed_std == 0.1 and config.sac.n_step == 3 and not config.sac.entropy_backup
+    with pytest.raises(BenchError, match="fixed-std actor"):
+        rot_engine(tmp_path / "sac", recorded, ["sac.fixed_std=null"])
     whole = rot_engine(tmp_path / "whole", dataset)
     demo_obs, demo_act = whole.method.demo_obs, whole.method.demo_act
     with torch.no_grad():
