@@ -224,7 +224,7 @@ class Engine:
         which envs' episodes ended, the finished episodes)."""
         c, method, env = self.count, self.method, self.env
         start = time.perf_counter()
-        warm = len(self.buffer) < self.sac.learning_starts
+        warm = method.random_warmup and len(self.buffer) < self.sac.learning_starts
         out = method.act(self.obs, WARMUP if warm else EXPLORE, c.decisions)
         n = env.num_envs
         obs0 = obs = self.obs

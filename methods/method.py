@@ -15,6 +15,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``eval_metrics`` | extra columns of ``on_eval``'s rows that results and plots should keep |
 | ``run_defaults`` | ``--set``-style overrides applied after the profile and before the user's (RLPD's LayerNorm critic) |
 | ``relabels_episodes`` | hold each training episode's rows until it ends and pass them through ``relabel_episode`` |
+| ``random_warmup`` | act in ``WARMUP`` (random) until learning starts; False: ``EXPLORE`` from the first decision (a pretrained or base actor) |
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
 | ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
@@ -24,7 +25,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 
 | hook | called | must return |
 |---|---|---|
-| ``act(obs, mode, step)`` | each training decision (``WARMUP`` before learning starts, then ``EXPLORE``) | ``ActOut``: env actions (N, chunk, A), what to store as the actor's output, extras to store |
+| ``act(obs, mode, step)`` | each training decision (``WARMUP`` before learning starts if ``random_warmup``, then ``EXPLORE``) | ``ActOut``: env actions (N, chunk, A), what to store as the actor's output, extras to store |
 | ``eval_act(obs, mode)`` | each evaluation env step (``EVAL``: the reported policy, deterministic; ``EVAL_BASE``: the base alone, for step 0; ``CURRICULUM``: the method's own) | (N, A) actions |
 | ``reset_eval(mask)`` | evaluation envs in ``mask`` start an episode | - |
 | ``observe(obs, active)`` | inside a chunk, after its first env step | - |
@@ -141,6 +142,7 @@ class Method:
     eval_metrics: ClassVar[tuple[str, ...]] = ()
     run_defaults: ClassVar[tuple[str, ...]] = ()
     relabels_episodes: ClassVar[bool] = False
+    random_warmup: ClassVar[bool] = True
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx

@@ -69,8 +69,6 @@ class OfflineMethod(Method):
 
     def __init__(self, cfg: OfflineOptions, ctx):
         super().__init__(cfg, ctx)
-        if ctx.demos is None:
-            raise BenchError(f"{self.name} needs demonstrations, and this run has no demo source")
         self.demo_summary: dict = {}
 
     @property

@@ -153,12 +153,18 @@ class SquashedGaussianActor(nn.Module):
         if deterministic:
             return torch.tanh(mean), None
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(self.log_std(h)) + 1)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
-        u = mean + log_std.exp() * noise
-        # log N(u) - log|d tanh(u)/du|, the latter written stably as 2(log 2 - u - softplus(-2u))
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-                    - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return torch.tanh(u), log_prob
+        return squashed_sample(mean, log_std, generator)
+
+
+def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor,
+                    generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """a = tanh(u), u ~ N(mean, exp(log_std)): (a, log-prob of a summed over dims)."""
+    noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+    u = mean + log_std.exp() * noise
+    # log N(u) - log|d tanh(u)/du|, the latter written stably as 2(log 2 - u - softplus(-2u))
+    log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    return torch.tanh(u), log_prob
 
 
 class FixedStdActor(nn.Module):

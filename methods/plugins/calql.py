@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from methods.method import EXPLORE, WARMUP, register_method
+from methods.method import register_method
 from methods.offline import OfflineMethod, OfflineOptions
 
 
@@ -57,13 +57,11 @@ class CalQL(OfflineMethod):
     description = "Cal-QL: calibrated conservative offline pretraining on the demos, then online SAC"
     Config = CalQLOptions
     run_defaults = ("sac.target_samples=10", "sac.entropy_backup=False")
+    random_warmup = False  # explore from the pretrained actor
 
     @property
     def pretrain_updates(self) -> int:
         return self.cfg.pretrain_updates
-
-    def act(self, obs, mode, step):
-        return super().act(obs, EXPLORE if mode == WARMUP else mode, step)  # explore from the pretrained actor
 
     def critic_loss_extra(self, agent, batch, generator):
         if "mc_return" not in batch:  # online batches: plain SAC

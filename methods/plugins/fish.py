@@ -15,6 +15,7 @@ image encoder and the tiling of actions in the networks' inputs are not used: st
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,15 +37,21 @@ class NearestNeighbourBase:
         self.memory, self.tolerance = memory, tolerance
         self.recent: list[list[int]] = [[] for _ in range(num_envs)]
 
+    def for_envs(self, num_envs: int) -> NearestNeighbourBase:
+        """The same demo index (shared, not copied) acting in ``num_envs`` other envs."""
+        twin = copy.copy(self)
+        twin.recent = [[] for _ in range(num_envs)]
+        return twin
+
     def act(self, obs: torch.Tensor, envs: list[int] | None = None, update: bool = True) -> torch.Tensor:
         """(len(envs), A) actions for ``obs`` of those envs (all by default); ``update`` False peeks."""
         envs = list(range(len(self.recent))) if envs is None else envs
         dist = torch.cdist((obs - self.mean) / self.std, self.frames)
-        order = dist.topk(min(self.memory + 1, len(self.frames)), largest=False).indices  # enough to skip past
+        order = dist.topk(min(self.memory + 1, len(self.frames)), largest=False).indices.tolist()  # enough to skip past
         picks = []
         for row, env in enumerate(envs):
             recent = self.recent[env]
-            pick = next((int(i) for i in order[row] if recent.count(int(i)) <= self.tolerance), int(order[row, 0]))
+            pick = next((i for i in order[row] if recent.count(i) <= self.tolerance), order[row][0])
             if update:
                 recent.append(pick)
                 del recent[:-self.memory]
@@ -90,7 +97,7 @@ class FISH(Method):
         obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float32)
         actions = np.concatenate([e.actions for e in dataset.episodes]).astype(np.float32)
         self.vinn = NearestNeighbourBase(obs, actions, ctx.num_envs, cfg.memory, cfg.tolerance)
-        self.eval_vinn = NearestNeighbourBase(obs, actions, ctx.eval_envs, cfg.memory, cfg.tolerance)
+        self.eval_vinn = self.vinn.for_envs(ctx.eval_envs)
         self.rewarder = OTRewarder(dataset, cfg.sinkhorn_epsilon, cfg.sinkhorn_iters, cfg.reward_scale)
         self.num_demos, self.demo_steps = dataset.num_episodes, len(obs)
         self._next_base: torch.Tensor | None = None  # VINN's action at the current training obs

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from methods.method import EXPLORE, WARMUP, Method, register_method
+from methods.method import Method, register_method
 from methods.offline import method_demos
 from methods.ot_reward import OTOptions, OTRewarder
 from tasks.errors import BenchError
@@ -53,6 +53,7 @@ class ROT(Method):
     Config = ROTOptions
     run_defaults = ("sac.fixed_std=0.1", "sac.n_step=3", "sac.entropy_backup=False")
     relabels_episodes = True
+    random_warmup = False  # explore from the BC actor
 
     def __init__(self, cfg: ROTOptions, ctx):
         super().__init__(cfg, ctx)
@@ -72,9 +73,6 @@ class ROT(Method):
         if sac_cfg.fixed_std is None:  # its BC term is the likelihood under that fixed std
             raise BenchError("rot needs a fixed-std actor: keep sac.fixed_std set (its default 0.1)")
         return None
-
-    def act(self, obs, mode, step):
-        return super().act(obs, EXPLORE if mode == WARMUP else mode, step)  # explore from the BC actor
 
     # ---- behaviour cloning and the actor loss ---------------------------------------------------
     def _demo_nll(self, agent, size: int) -> torch.Tensor:

@@ -24,7 +24,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from methods.base.frozen import Normalizer
-from methods.method import EVAL_BASE, EXPLORE, WARMUP, ActOut, BasePolicyMethod, register_method
+from methods.method import EVAL_BASE, ActOut, BasePolicyMethod, register_method
+from methods.sac import squashed_sample
 from tasks.errors import BenchError
 
 
@@ -91,12 +92,8 @@ class BaseActor(nn.Module):
         mean = torch.atanh(action.clamp(-0.999, 0.999))
         if deterministic:
             return torch.tanh(mean), None
-        log_std = self.log_std.clamp(self.log_std_min, self.log_std_max).expand_as(mean)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
-        u = mean + log_std.exp() * noise
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-                    - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return torch.tanh(u), log_prob
+        return squashed_sample(mean, self.log_std.clamp(self.log_std_min, self.log_std_max).expand_as(mean),
+                               generator)
 
 
 @dataclass
@@ -123,6 +120,7 @@ class SACFinetune(BasePolicyMethod):
     description = "the base network itself as SAC's actor (LoRA adapters), fine-tuned online"
     Config = FinetuneOptions
     run_defaults = ("sac.critic_warmup=2000",)
+    random_warmup = False  # the base explores from the first decision
 
     def __init__(self, cfg: FinetuneOptions, ctx):
         super().__init__(cfg, ctx)
@@ -145,7 +143,7 @@ class SACFinetune(BasePolicyMethod):
     def act(self, obs, mode, step):
         self.base.act(obs)  # advances the window
         window = self.base.window().flatten(1)
-        out = self.policy_output(obs, EXPLORE if mode == WARMUP else mode, actor_in=window)  # the base explores
+        out = self.policy_output(obs, mode, actor_in=window)
         return ActOut(out.view(len(obs), 1, self.act_dim), out, {"window": window})
 
     def after_decision(self, next_obs, final_obs, done):
