@@ -23,7 +23,7 @@ from methods.base.frozen import FrozenPolicy, Normalizer, check_rollout_mode
 from methods.base.models import BaseModel, WindowSpec, get_arch
 from methods.config import apply_overrides
 from methods.evaluation import evaluate
-from tasks.dataset import DemoDataset
+from tasks.dataset import DemoDataset, NormStats
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError, unknown_choice
 from tasks.registry import TaskSpec
@@ -44,6 +44,10 @@ class OptimConfig:
     grad_clip: gradient-norm clip.
     obs_noise: std of Gaussian noise added to each batch's z-scored observations (0 = none): a
         common behaviour-cloning regulariser that widens the states a policy acts well from.
+    obs_std_floor: lower bound on each observation dim's std in the z-scoring (0 = the dataset's
+        std as is). A dim the demos barely vary (StackCube's cube-B height: std 1e-4 m) turns a
+        sub-millimetre change into a z-score far outside training; the floor is stored with the
+        checkpoint's statistics, so every rollout of the base sees the same scaling.
     """
 
     steps: int = 1000
@@ -55,6 +59,7 @@ class OptimConfig:
     ema_decay: float = 0.0
     grad_clip: float = 10.0
     obs_noise: float = 0.0
+    obs_std_floor: float = 0.0
 
 
 @dataclass
@@ -126,8 +131,9 @@ def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str]
     config = apply_overrides(config, overrides)
     if config.optim.steps < 1 or config.optim.batch_size < 1 or config.optim.lr <= 0:
         raise BenchError("optim.steps and optim.batch_size must be >= 1 and optim.lr > 0")
-    if config.optim.obs_noise < 0:
-        raise BenchError(f"optim.obs_noise must be >= 0, got {config.optim.obs_noise}")
+    if config.optim.obs_noise < 0 or config.optim.obs_std_floor < 0:
+        raise BenchError(f"optim.obs_noise and optim.obs_std_floor must be >= 0, got "
+                         f"{config.optim.obs_noise} and {config.optim.obs_std_floor}")
     if config.eval.every < 1 or config.eval.episodes < 1 or config.eval.envs < 1:
         raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
     if config.eval.model_split not in ("source", "target", "all"):
@@ -188,7 +194,8 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
     generator = torch.Generator().manual_seed(config.seed)
     arch_cls, _ = get_arch(config.arch)
     model: BaseModel = arch_cls(spec.obs_dim, spec.act_dim, config.model)
-    norm = Normalizer(dataset.stats)
+    stats = training_stats(dataset, config.optim)
+    norm = Normalizer(stats)
     sampler = WindowSampler(dataset, model.window, norm)
     model.prepare(sampler.actions, generator)
     o = config.optim
@@ -226,8 +233,8 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
                 sink.write_logs(log_rows, evals)
             if step % config.eval.every == 0 or step == o.steps:
                 policy_model = ema if ema is not None else model
-                metrics = _evaluate(policy_model, dataset, eval_env, config.eval.episodes, config.seed, mode)
-                name = sink.save_checkpoint(step, policy_model, dataset.stats, spec.id, metrics, mode)
+                metrics = _evaluate(policy_model, stats, eval_env, config.eval.episodes, config.seed, mode)
+                name = sink.save_checkpoint(step, policy_model, stats, spec.id, metrics, mode)
                 evals.append({"step": step, "wall_time": round(time.time() - start, 2),
                               "checkpoint": name, **metrics})
                 if metrics["success_once"] > best[0]:  # strict: the first maximum is kept
@@ -241,7 +248,7 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
             bar.update(1)
         bar.close()
         train_time = time.time() - start
-        final = _evaluate(best_model, dataset, eval_env, config.eval.final_episodes, config.seed + 1, mode)
+        final = _evaluate(best_model, stats, eval_env, config.eval.final_episodes, config.seed + 1, mode)
     finally:
         eval_env.close()
     return {"best_eval_success": best[0], "best_step": best[1], "final_success": final["success_once"],
@@ -259,8 +266,16 @@ def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
         e.copy_(b)
 
 
-def _evaluate(model: BaseModel, dataset: DemoDataset, env, episodes: int, seed: int, mode: str = "eval") -> dict:
-    policy = FrozenPolicy(copy.deepcopy(model), dataset.stats, env.num_envs, seed=seed, rollout_mode=mode)
+def training_stats(dataset: DemoDataset, optim: OptimConfig) -> NormStats:
+    """The dataset's statistics with ``optim.obs_std_floor`` applied (unchanged at 0)."""
+    if optim.obs_std_floor <= 0:
+        return dataset.stats
+    floored = np.maximum(dataset.stats.obs_std, optim.obs_std_floor).astype(np.float32)
+    return replace(dataset.stats, obs_std=floored)
+
+
+def _evaluate(model: BaseModel, stats: NormStats, env, episodes: int, seed: int, mode: str = "eval") -> dict:
+    policy = FrozenPolicy(copy.deepcopy(model), stats, env.num_envs, seed=seed, rollout_mode=mode)
     return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
 
 

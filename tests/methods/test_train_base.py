@@ -89,7 +89,25 @@ def test_observation_noise_changes_the_trained_weights(capsys, door_file):
     assert any(not torch.equal(w[0][k], w[1][k]) for k in w[0])
     assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
                  "--set", "optim.obs_noise=-1"]) == 2
-    assert "optim.obs_noise must be >= 0" in capsys.readouterr().err
+    assert "optim.obs_noise and optim.obs_std_floor must be >= 0" in capsys.readouterr().err
+
+
+def test_the_observation_std_floor_is_stored_with_the_checkpoint(capsys, door_file):
+    import numpy as np
+
+    plain = train(capsys, door_file)
+    floored = train(capsys, door_file, "--set", "optim.obs_std_floor=1.0")
+    assert floored["run_dir"] != plain["run_dir"]
+    std = {name: load_frozen_policy(r["checkpoint"], num_envs=1, task_id="adroit/Door").norm.obs_std.numpy()
+           for name, r in (("plain", plain), ("floored", floored))}
+    assert std["plain"].min() < 1.0 < std["plain"].max()  # dims below the floor are raised, the others kept
+    np.testing.assert_allclose(std["floored"], np.maximum(std["plain"], 1.0), rtol=1e-6)
+    spec = get_task("adroit/Door")
+    assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20", "optim.obs_std_floor=0"], 0),
+                   "0" * 16) == "5c01315dfabd"
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "optim.obs_std_floor=-0.1"]) == 2
+    assert "optim.obs_std_floor must be >= 0" in capsys.readouterr().err
 
 
 def test_checkpoint_near_takes_the_closest_success_and_the_earliest_on_a_tie(tmp_path):
