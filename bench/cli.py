@@ -111,9 +111,22 @@ def cmd_quickstart(args) -> int:
     return quickstart.run_quickstart(args.demos, args.seeds, steps, Path(args.out or "results/quickstart"), list_tasks)
 
 
+def _set_threads(threads: int | None) -> None:
+    """Torch's intra-op threads for this process: two processes each spinning torch's default
+    (every core) on the same cores run several times slower than with one thread each."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise BenchError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def cmd_train_base(args) -> int:
     from bench.bases import checkpoint_near, obtain_base
 
+    _set_threads(args.threads)
     result, demos = obtain_base(args.task, args.arch, args.profile, args.set, args.seed,
                                 demos_path=args.demos, minari_id=args.minari,
                                 num_demos=args.num_demos, force=args.force)
@@ -139,6 +152,7 @@ def cmd_train_base(args) -> int:
 def cmd_probe_base(args) -> int:
     from bench.probe import NOISE, OFFSETS, parse_sizes, probe_base, render_probe
 
+    _set_threads(args.threads)
     rows = probe_base(args.task, args.arch, args.ckpt,
                       noise=NOISE if args.noise is None else parse_sizes(args.noise),
                       offsets=OFFSETS if args.offsets is None else parse_sizes(args.offsets),
@@ -391,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="demos to use (generated ManiSkill default: 100 quick, 1000 paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: torch's, all cores); 1 per process when several run at once")
     p.add_argument("--target-success", type=float, default=None,
                    help="report the evaluated checkpoint closest to this success (a weak base)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -406,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="constant offsets on every action dim, each run as +s and -s (default 0.01,0.02,0.05)")
     p.add_argument("--episodes", type=int, default=50, help="fixed-seed episodes per condition (default 50)")
     p.add_argument("--envs", type=int, default=10, help="parallel envs (default 10)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, all cores)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seeds, base sampling and noise (default 0)")
     p.add_argument("--rollout-mode", default=None, choices=["eval", "dropout"],
                    help="how the base acts: eval, or dropout kept on (BeT); default: the checkpoint's (eval)")

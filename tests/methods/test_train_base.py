@@ -129,6 +129,20 @@ def test_bad_overrides_fail_before_any_work(capsys, door_file):
                  "--set", "optim.steps=0"]) == 2
     assert main(["train-base", "adroit/Pen", "--arch", "mlp", "--demos", str(door_file)]) == 2
     assert "does not match adroit/Pen" in capsys.readouterr().err
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file), "--threads", "0"]) == 2
+    assert capsys.readouterr().err == "bench: error: --threads must be >= 1, got 0\n"
+
+
+def test_threads_set_torch_and_leave_the_cache_key_alone(capsys, door_file):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        plain = train(capsys, door_file)
+        one = train(capsys, door_file, "--threads", "1")
+        assert torch.get_num_threads() == 1 and one["cached"] and one["run_dir"] == plain["run_dir"]
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.slow
