@@ -3,9 +3,7 @@
 Every condition runs the project's evaluation protocol (the same fixed seeds, exactly E
 episodes) on fresh simulators with a fresh ``FrozenPolicy`` of the same seed, so conditions
 differ only in what is added to the base's actions: N(0, sigma) noise or a constant +-size on
-every action dim, in the env's action units, clipped to the env's action bounds. Each row also
-reports the largest z-score (by the base's own normalisation) any observation dim reached: a
-base whose inputs leave the demos' range under a small perturbation is acting out of distribution.
+every action dim, in the env's action units, clipped to the env's action bounds.
 """
 
 from __future__ import annotations
@@ -81,15 +79,13 @@ def probe_base(task: str, arch: str | None, checkpoint: str | os.PathLike,
             if i:
                 env.renew()  # a reused simulator drifts from a fresh one (ManiSkill)
             policy = FrozenPolicy(model, stats, env.num_envs, seed=seed, task_id=spec.id, rollout_mode=mode)
-            z_max = torch.zeros(spec.obs_dim)
-            act = _perturbed(policy, kind, size, low, high, torch.Generator().manual_seed(seed), z_max)
+            act = _perturbed(policy, kind, size, low, high, torch.Generator().manual_seed(seed))
             start = time.perf_counter()
             m = evaluate(env, act, policy.reset, episodes, seed).metrics()
             rows.append({"perturbation": kind, "size": size, "success": m["success_once"],
                          "success_at_end": m["success_at_end"], "return": m["return"], "length": m["length"],
                          "episodes": int(m["episodes"]), "rollout_mode": mode,
-                         "seconds": round(time.perf_counter() - start, 1),
-                         "max_obs_z": round(float(z_max.max()), 2), "max_obs_z_dim": int(z_max.argmax())})
+                         "seconds": round(time.perf_counter() - start, 1)})
             if progress:
                 label = "clean" if kind == "none" else f"{kind} {_size(kind, size)}"
                 print(f"probe {spec.id} ({mode}): {label}: success {m['success_once']:.0%} "
@@ -100,9 +96,8 @@ def probe_base(task: str, arch: str | None, checkpoint: str | os.PathLike,
 
 
 def _perturbed(policy: FrozenPolicy, kind: str, size: float, low: torch.Tensor, high: torch.Tensor,
-               generator: torch.Generator, z_max: torch.Tensor):
+               generator: torch.Generator):
     def act(obs: torch.Tensor) -> torch.Tensor:
-        torch.maximum(z_max, policy.norm.obs(obs.float()).abs().amax(0), out=z_max)
         action = policy.act(obs)
         if kind == "none":  # untouched, so the clean row is exactly a plain evaluation
             return action
@@ -121,11 +116,10 @@ def _size(kind: str, size: float) -> str:
 def render_probe(rows: list[dict]) -> str:
     """The rows as a markdown table, with each condition's change against the clean row."""
     clean = next((r["success"] for r in rows if r["perturbation"] == "none"), None)
-    lines = ["| perturbation | size | success | vs clean | return | length | episodes | max obs \\|z\\| (dim) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| perturbation | size | success | vs clean | return | length | episodes |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         delta = "-" if clean is None or r["perturbation"] == "none" else f"{100 * (r['success'] - clean):+.0f} pp"
         lines.append(f"| {r['perturbation']} | {_size(r['perturbation'], r['size'])} | {r['success']:.0%} "
-                     f"| {delta} | {r['return']:.2f} | {r['length']:.1f} | {r['episodes']} "
-                     f"| {r['max_obs_z']:.1f} ({r['max_obs_z_dim']}) |")
+                     f"| {delta} | {r['return']:.2f} | {r['length']:.1f} | {r['episodes']} |")
     return "\n".join(lines) + "\n"

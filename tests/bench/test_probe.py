@@ -40,9 +40,6 @@ def test_probe_rows_clean_is_a_plain_evaluation_and_offsets_hurt(pen_base):
     assert clean["success"] > 0, "the tiny base should solve some episodes, or the offset check is vacuous"
     # all actions at +1 fail; at -1 one of these Pen starts still succeeds (as with no action at all)
     assert rows[2]["success"] < clean["success"] and rows[3]["success"] <= clean["success"]
-    # every joint pushed to its lower limit takes the hand's observations far out of the demos' range
-    assert all(0 <= r["max_obs_z_dim"] < 45 and r["max_obs_z"] > 0 for r in rows)
-    assert rows[3]["max_obs_z"] > 2 * rows[0]["max_obs_z"]
     table = render_probe(rows)
     assert table.count("\n") == 6 and "| offset | +1 |" in table and "| noise | 0.05 |" in table
 
