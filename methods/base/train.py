@@ -45,9 +45,10 @@ class OptimConfig:
     obs_noise: std of Gaussian noise added to each batch's z-scored observations (0 = none): a
         common behaviour-cloning regulariser that widens the states a policy acts well from.
     obs_std_floor: lower bound on each observation dim's std in the z-scoring (0 = the dataset's
-        std as is). A dim the demos barely vary (StackCube's cube-B height: std 1e-4 m) turns a
+        std as is). A dim the demos barely vary (StackCube's cube-B height: std 7e-5 m) turns a
         sub-millimetre change into a z-score far outside training; the floor is stored with the
-        checkpoint's statistics, so every rollout of the base sees the same scaling.
+        checkpoint's statistics, so every rollout of the base sees the same scaling. (Measured:
+        it does not make the StackCube BeT less fragile; README, "Observation std floor".)
     """
 
     steps: int = 1000
