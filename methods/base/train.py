@@ -268,9 +268,7 @@ def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
 
 
 def training_stats(dataset: DemoDataset, optim: OptimConfig) -> NormStats:
-    """The dataset's statistics with ``optim.obs_std_floor`` applied (unchanged at 0)."""
-    if optim.obs_std_floor <= 0:
-        return dataset.stats
+    """The dataset's statistics with ``optim.obs_std_floor`` applied (the same values at 0)."""
     floored = np.maximum(dataset.stats.obs_std, optim.obs_std_floor).astype(np.float32)
     return replace(dataset.stats, obs_std=floored)
 
