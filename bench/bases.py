@@ -10,15 +10,21 @@
 
 ``key`` hashes the task, the demonstrations and the training config, so the same request
 returns the stored run instead of training again. A run is trained in ``<key>.partial`` and
-renamed when complete, so a killed training never leaves a run that looks finished.
+renamed when complete, so a killed training never leaves a run that looks finished. One process
+trains a key at a time: it holds ``<key>.lock`` (flock, dropped by the kernel when the process
+dies); a second process asking for the same key says so and waits, then finds the stored run.
+A ``.partial`` left by a killed trainer is removed by the next one, under the lock.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import shutil
+import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -86,14 +92,15 @@ def dataset_fingerprint(dataset: DemoDataset) -> str:
 
 
 # Options added after bases were cached: at these defaults they leave a base's key as it was.
-LATER_OPTIONS = {("eval", "rollout_mode"): "eval", ("optim", "obs_noise"): 0.0, ("optim", "obs_std_floor"): 0.0}
+LATER_OPTIONS = {("eval", "rollout_mode"): "eval", ("optim", "obs_noise"): 0.0, ("optim", "obs_std_floor"): 0.0,
+                 ("model", "tanh_head"): False, ("model", "action_scale"): 1.0}
 
 
 def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
     config_dict = to_dict(config)
     for (section, name), default in LATER_OPTIONS.items():
-        if config_dict[section][name] == default:
-            del config_dict[section][name]
+        if config_dict[section].get(name, default) == default:  # absent: an architecture without it
+            config_dict[section].pop(name, None)
     payload = json.dumps({"task": spec.id, "data": fingerprint, "config": config_dict}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
@@ -109,17 +116,40 @@ def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, ro
     run_dir = root / spec.suite / spec.name / config.arch / run_key(spec, config, dataset_fingerprint(dataset))
     if (run_dir / RESULT).exists() and not force:
         return _result_from(run_dir, cached=True)
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # a forced run starts over
-    partial = run_dir.with_name(run_dir.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    meta = json.loads(json.dumps(dataset.meta, default=str))
-    write_json(partial / "config.json", {"task": spec.id, "config": to_dict(config),
-                                         "dataset": {**dataset.summary(), **meta}})
-    result = fit(spec, dataset, config, BaseRunFiles(partial), progress)
-    write_json(partial / RESULT, result)
-    os.replace(partial, run_dir)
+    with key_lock(run_dir) as waited:
+        if (run_dir / RESULT).exists() and (waited or not force):  # trained meanwhile by the holder
+            return _result_from(run_dir, cached=True)
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # a forced run starts over
+        partial = run_dir.with_name(run_dir.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)  # a killed trainer's; nobody else writes it (the lock)
+        meta = json.loads(json.dumps(dataset.meta, default=str))
+        write_json(partial / "config.json", {"task": spec.id, "config": to_dict(config),
+                                             "dataset": {**dataset.summary(), **meta}})
+        result = fit(spec, dataset, config, BaseRunFiles(partial), progress)
+        write_json(partial / RESULT, result)
+        os.replace(partial, run_dir)
     return _result_from(run_dir, cached=False)
+
+
+@contextmanager
+def key_lock(run_dir: Path):
+    """Hold ``<key>.lock`` for the block; yields whether another process held it first (then this
+    one waited for it, saying so on stderr)."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(run_dir.with_name(run_dir.name + ".lock"), "a") as f:
+        waited = False
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            waited = True
+            print(f"bench: another process is training base {run_dir.name} ({run_dir.parent}); waiting for it",
+                  file=sys.stderr, flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield waited
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,

@@ -80,12 +80,14 @@ class LocalPool:
     (submitit's LocalExecutor starts every job at once, which is why this exists.)
     """
 
-    def __init__(self, jobs: int, threads: int | None = None, progress: bool | None = None):
+    def __init__(self, jobs: int, threads: int | None = None, progress: bool | None = None,
+                 log_every: float = 60.0):
         if jobs < 1:
             raise BenchError(f"--jobs must be >= 1, got {jobs}")
         self.jobs = jobs
         self.threads = threads or _threads_per_job(jobs)
         self.progress = sys.stderr.isatty() if progress is None else progress
+        self.log_every = log_every  # seconds between progress lines when stderr is not a terminal
 
     def run(self, specs: list[RunSpec], out: Path, base_ckpts: dict[tuple[str, str], str]) -> list[Outcome]:
         todo = [s for s in specs if _status(s, out)[0] != "done"]
@@ -95,6 +97,7 @@ class LocalPool:
         start = time.perf_counter()
         total = len(specs)
         self._report(outcomes, running, total, start, final=False)
+        shown = time.perf_counter()
         try:
             while todo or running:
                 while todo and len(running) < self.jobs:
@@ -111,6 +114,9 @@ class LocalPool:
                     log.close()
                     running[proc] = (spec, time.perf_counter())
                 time.sleep(0.2)
+                if time.perf_counter() - shown >= (2.0 if self.progress else self.log_every):
+                    shown = time.perf_counter()
+                    self._report(outcomes, running, total, start, final=False, live=True, out=out)
                 for proc in [p for p in running if p.poll() is not None]:
                     spec, began = running.pop(proc)
                     status, error = _status(spec, out)
@@ -127,7 +133,8 @@ class LocalPool:
         self._report(outcomes, running, total, start, final=True)
         return outcomes
 
-    def _report(self, outcomes, running, total, start, final, finished: Outcome | None = None) -> None:
+    def _report(self, outcomes, running, total, start, final, finished: Outcome | None = None,
+                live: bool = False, out: Path | None = None) -> None:
         done = sum(o.status == "done" for o in outcomes)
         failed = sum(o.status not in ("done", "skipped") for o in outcomes)
         timed = [o.seconds for o in outcomes if o.seconds > 0]
@@ -137,6 +144,12 @@ class LocalPool:
             seconds = sum(timed) / len(timed) * (remaining + len(running)) / self.jobs
             eta = f", ETA {seconds / 60:.0f} min"
         line = f"[sweep] {done}/{total} done, {len(running)} running, {failed} failed{eta}"
+        if live:
+            parts = [run_progress(spec, out) for spec, _ in running.values()]
+            line += "".join(f" | {p}" for p in parts if p)
+            if not self.progress:
+                print(line, file=sys.stderr, flush=True)
+                return
         if self.progress:
             print("\r" + line.ljust(72), end="\n" if final else "", file=sys.stderr, flush=True)
         elif finished is not None or final:
@@ -144,6 +157,28 @@ class LocalPool:
             if finished is not None and finished.error:
                 what += f" ({finished.error})"
             print(line + what, file=sys.stderr, flush=True)
+
+
+def run_progress(spec: RunSpec, out: Path) -> str:
+    """One running run's progress from its own files: env steps of its total, its last
+    evaluation's success, and an ETA from its logged env-steps/s ('' before it has logged)."""
+    run_dir = spec.run_dir(out)
+    state = rundir.inspect(run_dir)
+    total = state.engine.get("total_steps")
+    try:
+        rows = rundir.read_csv_rows(run_dir / rundir.TRAIN, rundir.TRAIN_COLUMNS)
+    except (rundir.Damaged, OSError):
+        rows = []
+    steps = int(float(rows[-1]["env_step"])) if rows else (int(state.evals[-1]["env_step"]) if state.evals else 0)
+    if not total:
+        return ""
+    text = f"{spec.method} seed={spec.seed}: {steps:,}/{total:,}"
+    if state.evals:
+        text += f", success {float(state.evals[-1]['success_once']):.2f}"
+    sps = [float(r["value"]) for r in rows if r["key"] == "sps"]
+    if sps and sps[-1] > 0:
+        text += f", ETA {(total - steps) / sps[-1] / 60:.0f} min"
+    return text
 
 
 def _status(spec: RunSpec, out: Path) -> tuple[str, str | None]:

@@ -28,6 +28,7 @@ import io
 import json
 import math
 import os
+import shutil
 import socket
 import time
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-from tasks.errors import BenchError
+from tasks.errors import BenchError, EnvironmentProblem
 
 CONFIG, INFO, EVALS, TRAIN, DONE, LOG, LOCK = ("config.json", "run.json", "eval.csv", "train.csv", "DONE",
                                                "log.txt", ".lock")
@@ -61,16 +62,33 @@ def run_path(out: str | Path, task: str, method: str, variant: str, seed: int) -
 
 # ---- writing ----------------------------------------------------------------------------------
 
+class WriteFailed(EnvironmentProblem):
+    """A file could not be written (full disk, read-only or failing filesystem, permissions)."""
+
+
 def atomic_write(path: Path, data: str | bytes) -> None:
-    """Replace ``path`` with ``data`` all at once: a crash leaves the old file or the new one."""
+    """Replace ``path`` with ``data`` all at once: a crash leaves the old file or the new one.
+    An I/O error leaves the old file too and becomes one ``WriteFailed`` line (exit 1)."""
     path = Path(path)
     _writable(path.parent)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        try:
+            free = f"{shutil.disk_usage(path.parent).free / 1024:,.0f} KB free there"
+        except OSError:
+            free = "free space unknown"
+        raise WriteFailed(f"cannot write {path}: {error.strerror or error} ({free}); nothing already written "
+                          "was changed, and the run resumes from its last checkpoint once this is fixed") from None
 
 
 def atomic_save(obj, path: Path) -> None:

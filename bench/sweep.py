@@ -88,7 +88,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
     ``demos`` maps task ids (or ``*`` for every task) to demonstration files for training bases.
     An override ``METHOD:key=value`` applies to that method's runs only (``policy_decorator:method.H=20000``).
     """
-    from methods.method import get_method, list_methods, load_plugin
+    from methods.method import get_method, list_methods, load_plugin, refusal
     from tasks.registry import resolve_tasks
 
     for path in plugins or []:
@@ -109,6 +109,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         if not method_names:
             raise BenchError(f"ablation {ablation!r} is declared by {', '.join(owners)}, none of --methods {methods}")
     shared, per_method = _split_overrides(overrides or [], method_names)
+    backbone = next((item.split("=", 1)[1] for item in reversed(shared) if item.startswith("backbone=")), "sac")
     specs, skipped = [], []
     for spec in resolve_tasks(tasks):
         ok, reason = spec.availability()
@@ -116,7 +117,14 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
             skipped.append((spec.id, reason))
             continue
         for name in method_names:
-            uses_base = get_method(name).uses_base
+            cls = get_method(name)
+            why = refusal(cls, base, backbone)
+            if why:
+                if methods != "all":
+                    raise BenchError(why)
+                skipped.append((f"{spec.id} {name}", why))
+                continue
+            uses_base = cls.uses_base
             run_base = base if uses_base else None
             points = ablation_points(name, ablation) if ablation else [("", ())]
             for suffix, extra in points:

@@ -27,13 +27,14 @@ import torch
 from bench import rundir
 from methods.config import apply_overrides, to_dict
 from methods.engine import Diverged, Engine, EngineConfig
-from methods.method import MethodContext, get_method, load_plugin
+from methods.method import MethodContext, get_method, load_plugin, refusal
+from methods.ppo import PPOConfig
 from methods.sac import SACConfig
 from tasks.errors import BenchError
 from tasks.registry import get_task
 
 PACKAGES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "mani-skill", "sapien",
-            "stable-baselines3", "bench")
+            "stable-baselines3", "peft", "bench")
 
 # Profiles are overrides on the dataclass defaults, which are the paper's (tab:shared_hp and the
 # official code's defaults). Each quick value says why it differs.
@@ -60,6 +61,8 @@ class RunConfig:
     Args:
         base_rollout: how the frozen base acts: ``eval`` (network in eval mode), ``dropout``
             (BeT with dropout kept on, as the official code runs it), None: the mode its checkpoint prefers.
+        backbone: the RL core, ``sac`` or ``ppo`` (``methods.ppo``, settings in ``ppo``; its
+            discount is ``sac.gamma``).
     """
 
     task: str
@@ -68,8 +71,10 @@ class RunConfig:
     base_profile: str
     seed: int
     base_rollout: str | None = None
+    backbone: str = "sac"
     engine: EngineConfig = field(default_factory=EngineConfig)
     sac: SACConfig = field(default_factory=SACConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
     method: object = None
 
 
@@ -93,6 +98,8 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     if cls.uses_base:
         if base not in base_archs():
             raise BenchError(f"unknown base {base!r}. Valid: {', '.join(base_archs())}")
+        if cls.refuses_base(base):
+            raise BenchError(cls.refuses_base(base))
     else:
         base = None
     if steps is not None and steps < 1:
@@ -104,6 +111,12 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     if config.engine.total_steps is None:
         total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
+    if refusal(cls, base, config.backbone):
+        raise BenchError(refusal(cls, base, config.backbone))
+    if config.backbone == "ppo" and (config.sac.n_step > 1 or cls.relabels_episodes or config.method is not None
+                                     and getattr(config.method, "offline_ratio", 0)):
+        raise BenchError(f"{method} with backbone=ppo: PPO learns on-policy from its own rollouts "
+                         "(no n-step rows, relabelled episodes or demo batches)")
     if config.base_rollout not in (None, "eval", "dropout"):
         raise BenchError(f"--set base_rollout={config.base_rollout}: expected eval or dropout")
     if config.sac.buffer_size is not None and config.sac.buffer_size < config.engine.num_envs:
@@ -336,14 +349,16 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
     torch.manual_seed(config.seed)
     ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
-                        generator=torch.Generator().manual_seed(config.seed + 2), demos=demos)
+                        generator=torch.Generator().manual_seed(config.seed + 2), demos=demos,
+                        backbone=config.backbone)
     eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1)
     train_env = make_vec_env(spec, config.engine.num_envs, config.seed) if cls.learns else eval_env
     try:
         method = cls(config.method, ctx)
         return Engine(config.engine, config.sac, method, train_env, eval_env, store, config.seed,
                       progress=progress, label=f"{config.task} {config.method_name} seed={config.seed}",
-                      tensorboard=_tensorboard(tensorboard_dir))
+                      tensorboard=_tensorboard(tensorboard_dir),
+                      ppo=config.ppo if config.backbone == "ppo" else None)
     except BaseException:
         for env in {id(train_env): train_env, id(eval_env): eval_env}.values():
             env.close()

@@ -14,6 +14,10 @@ in a second buffer and mixed into every batch (``offline_ratio``, RLPD), an offl
 held until they end and relabelled before they are stored (``relabels_episodes``, ROT and FISH's
 transport rewards).
 
+With ``--set backbone=ppo`` the same loop learns on-policy (``methods.ppo``): the buffer holds
+one rollout of ``ppo.rollout`` decisions per env, ``update`` runs PPO on it once it is full and
+empties it, and a checkpoint cut marks each env's last row as the end of its episode.
+
 Evaluation follows one protocol (``methods.evaluation``): fixed seeds, exactly E episodes, the
 deterministic policy; at step 0 the base alone, then every ``eval_every`` env steps and at the
 end. Metrics are tidy rows handed to a ``RunStore`` (bench writes them to the run directory;
@@ -41,6 +45,7 @@ import torch
 from methods.evaluation import EvalResult, evaluate
 from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
 from methods.offline import mc_returns
+from methods.ppo import PPOAgent, PPOConfig
 from methods.replay import NStepReturns, ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
@@ -139,10 +144,12 @@ class Engine:
         seed: the run's seed (sampling, evaluation seeds).
         progress: print a line per evaluation on stderr.
         tensorboard: a ``SummaryWriter``-like object (``add_scalar``), or None.
+        ppo: the PPO settings to learn on-policy with (``methods.ppo``) instead of SAC; the buffer
+            then holds one rollout (``ppo.rollout`` decisions per env) and is emptied by each update.
     """
 
     def __init__(self, cfg: EngineConfig, sac: SACConfig, method: Method, train_env, eval_env, store: RunStore,
-                 seed: int, progress: bool = True, label: str = "", tensorboard=None):
+                 seed: int, progress: bool = True, label: str = "", tensorboard=None, ppo: PPOConfig | None = None):
         if cfg.total_steps is None:
             raise ValueError("EngineConfig.total_steps must be resolved before the engine is built")
         self.cfg, self.sac, self.method, self.env, self.eval_env = cfg, sac, method, train_env, eval_env
@@ -150,8 +157,15 @@ class Engine:
         if cfg.threads:  # before any network exists: MKL's QR in the orthogonal init depends on it
             torch.set_num_threads(cfg.threads)
         self.generator = torch.Generator().manual_seed(seed + 1)
-        self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
-                              method.critic_action_dim, actor=method.make_actor(sac)) if method.learns else None
+        self.ppo = ppo
+        if not method.learns:
+            self.agent = None
+        elif ppo is not None:
+            self.agent = PPOAgent(ppo, sac.gamma, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
+                                  actor=method.make_actor(sac))
+        else:
+            self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
+                                  method.critic_action_dim, actor=method.make_actor(sac))
         method.agent = self.agent
         self.buffer = None
         if method.learns:
@@ -160,6 +174,9 @@ class Engine:
             if sac.n_step > 1:
                 fields["discount"] = 0
             capacity = sac.buffer_size or math.ceil(cfg.total_steps / method.chunk) + train_env.num_envs
+            if ppo is not None:
+                fields["episode_end"] = 0  # where GAE's recursion stops
+                capacity = ppo.rollout * train_env.num_envs
             self.buffer = ReplayBuffer(capacity, fields)
         self.offline = None
         if method.learns and (method.offline_ratio > 0 or method.pretrain_updates > 0):
@@ -167,7 +184,8 @@ class Engine:
             self.offline = self._offline_buffer(fields, episodes) if episodes else None
         self.held: list[list[dict]] = [[] for _ in range(train_env.num_envs)]  # rows of episodes to relabel
         self._held_next_keys: tuple[str, ...] = ()
-        self.n_step = NStepReturns(sac.n_step, sac.gamma, train_env.num_envs) if method.learns and sac.n_step > 1 else None
+        self.n_step = (NStepReturns(sac.n_step, sac.gamma, train_env.num_envs)
+                       if method.learns and sac.n_step > 1 and ppo is None else None)
         self.count = Counters(next_checkpoint=cfg.checkpoint_every, next_log=cfg.log_every)
         self.seconds = {"collect": 0.0, "update": 0.0, "eval": 0.0}
         self.base_seconds_offset = 0.0
@@ -224,7 +242,7 @@ class Engine:
         which envs' episodes ended, the finished episodes)."""
         c, method, env = self.count, self.method, self.env
         start = time.perf_counter()
-        warm = method.random_warmup and len(self.buffer) < self.sac.learning_starts
+        warm = method.random_warmup and self.ppo is None and len(self.buffer) < self.sac.learning_starts
         out = method.act(self.obs, WARMUP if warm else EXPLORE, c.decisions)
         n = env.num_envs
         obs0 = obs = self.obs
@@ -252,9 +270,10 @@ class Engine:
         c.decisions += n
         c.pending += n
         self.seconds["collect"] += time.perf_counter() - start
+        on_policy = {"episode_end": done.float()} if self.ppo is not None else {}
         return ({"obs": obs0, "next_obs": final_obs, "actor_out": out.actor_out,
                  "reward": reward + self.cfg.reward_shift, "terminated": terminated.float(),
-                 **out.extras, **extras}, ("next_obs", "terminated", *extras), done, episodes)
+                 **out.extras, **extras, **on_policy}, ("next_obs", "terminated", *extras), done, episodes)
 
     def store_transition(self, transition: dict, next_keys: tuple[str, ...], done: torch.Tensor) -> None:
         """Into the buffer: as they are, or as n-step rows once complete (``sac.n_step``), or, for
@@ -290,8 +309,13 @@ class Engine:
             self.window.lengths.append(ep.length)
 
     def update(self) -> None:
-        """The rounds of SAC updates that are due (none before learning starts)."""
+        """The rounds of SAC updates that are due (none before learning starts), or PPO's update
+        once its rollout is complete."""
         c, sac = self.count, self.sac
+        if self.ppo is not None:
+            if len(self.buffer) == self.buffer.capacity:
+                self._ppo_update()
+            return
         if len(self.buffer) < sac.learning_starts:
             c.pending %= sac.training_freq
             return
@@ -325,8 +349,20 @@ class Engine:
                 losses = self.agent.update(self._sample(), self.method, self.generator, actor)
             for key, value in losses.items():
                 sums[key] = sums[key] + value if key in sums else value
+        self._account(sums, updates, start)
+
+    def _ppo_update(self) -> None:
+        """PPO on the complete rollout, which then starts anew."""
+        start = time.perf_counter()
+        rows = {key: value[:len(self.buffer)] for key, value in self.buffer.data.items()}
+        means, updates = self.agent.update(rows, self.env.num_envs, self.method, self.generator)
+        self.buffer.pos = self.buffer.size = 0
+        self._account({key: value * updates for key, value in means.items()}, updates, start)
+
+    def _account(self, sums: dict[str, torch.Tensor], updates: int, start: float) -> None:
+        """Count ``updates`` whose losses summed to ``sums`` (checked finite with one host sync)."""
         self.count.updates += updates
-        if not bool(torch.isfinite(torch.stack([v.float() for v in sums.values()])).all()):  # one host sync
+        if not bool(torch.isfinite(torch.stack([v.float() for v in sums.values()])).all()):
             raise Diverged(f"non-finite loss at env step {self.count.env_steps} (update {self.count.updates}): "
                            + ", ".join(f"{k} {float(v):.3g}" for k, v in sums.items() if k.endswith("loss")))
         self.window.updates += updates
@@ -376,6 +412,8 @@ class Engine:
             self.buffer.add(rows)  # the cut ends their episodes: shorter sums, bootstrapped
         for env in range(len(self.held)):
             self._store_episode(env)  # relabelled as the truncated episodes they now are
+        if self.ppo is not None and len(self.buffer):  # the rollout's last row of each env ends its episode
+            self.buffer.data["episode_end"][len(self.buffer) - self.env.num_envs:len(self.buffer)] = 1.0
         for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
             env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))
@@ -480,8 +518,7 @@ class Engine:
             "counters": dataclasses.asdict(self.count),
             "seconds": dict(self.seconds), "base_seconds": self.base_seconds(), "wall": self._wall(),
             "agent": agent.state_dict() if agent else None,
-            "optimizers": {n: getattr(agent, n).state_dict() for n in
-                           ("actor_optim", "critic_optim", "entropy_optim")} if agent else None,
+            "optimizers": {n: o.state_dict() for n, o in agent.optimizers().items()} if agent else None,
             "method": self.method.state_dict(),
             "rng": {"engine": self.generator.get_state(), "method": self.method.generator.get_state(),
                     "torch": torch.get_rng_state()},
@@ -514,8 +551,9 @@ class Engine:
         self._wall_before = state["wall"]
         if self.agent is not None:
             self.agent.load_state_dict(state["agent"])
+            optimizers = self.agent.optimizers()
             for name, opt_state in state["optimizers"].items():
-                getattr(self.agent, name).load_state_dict(opt_state)
+                optimizers[name].load_state_dict(opt_state)
         self.method.load_state_dict(state["method"])
         self.generator.set_state(state["rng"]["engine"])
         self.method.generator.set_state(state["rng"]["method"])

@@ -18,6 +18,8 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``random_warmup`` | act in ``WARMUP`` (random) until learning starts; False: ``EXPLORE`` from the first decision (a pretrained or base actor) |
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
+| ``backbones`` | the RL cores the method runs on (``("sac",)``; Policy Decorator and Residual RL also ``"ppo"``, ``--set backbone=ppo``) |
+| ``refuses_base(arch)`` (classmethod) | why the method cannot run on a base of that architecture (None: it can), checked before any work |
 | ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
 
 **Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
@@ -34,6 +36,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
 | ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
+| ``ppo_weight(rows)`` | PPO only: each rollout row's weight in the policy loss | (n,) tensor, or None for all 1 |
 | ``pretrain_update(agent, batch, generator)`` | each update of the offline phase (``pretrain_updates``); ``batch`` is offline rows or None | dict of loss tensors (default: a SAC update on ``batch``; ROT: behaviour cloning) |
 | ``relabel_episode(rows)`` | with ``relabels_episodes``, once per finished or cut training episode, before it is stored | its rows, e.g. with new rewards (ROT's optimal-transport reward) |
 | ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` or ``pretrain_updates`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
@@ -49,8 +52,10 @@ base: ``sac_finetune``).
 
 Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
 evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
-the base action at s and s' once per decision; methods mixing demos into their batches subclass
-``methods.offline.OfflineMethod``. Register with ``@register_method``; external
+the base action at s and s' once per decision (``base_chunk(obs)`` gives it to ``act``, which
+returns it in ``extras["base"]``; README, "Writing a residual", and ``examples/gated_residual.py``);
+methods whose actor is the base network subclass ``methods.finetune.BaseActorMethod``; methods
+mixing demos into their batches subclass ``methods.offline.OfflineMethod``. Register with ``@register_method``; external
 packages register through the ``bench.methods`` entry-point group, and ``load_plugin(path)``
 imports a user's file.
 """
@@ -107,6 +112,7 @@ class MethodContext:
         chunk: env steps per decision (the base's action chunk; 1 without a base).
         seed: the run's seed.
         generator: the method's own RNG (its state is checkpointed by the engine).
+        backbone: the RL core the run learns with, ``sac`` or ``ppo`` (``methods.ppo``).
         demos: (num_demos or None) -> the task's ``DemoDataset`` (the run's ``--demos`` file, else
             the task's source, as for base training); loaded only when called.
     """
@@ -120,6 +126,7 @@ class MethodContext:
     seed: int
     generator: torch.Generator
     demos: Callable | None = None
+    backbone: str = "sac"
 
 
 @dataclass
@@ -143,6 +150,7 @@ class Method:
     run_defaults: ClassVar[tuple[str, ...]] = ()
     relabels_episodes: ClassVar[bool] = False
     random_warmup: ClassVar[bool] = True
+    backbones: ClassVar[tuple[str, ...]] = ("sac",)
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
@@ -166,6 +174,13 @@ class Method:
 
     def extra_fields(self) -> dict[str, int]:
         return {}
+
+    @classmethod
+    def refuses_base(cls, arch: str) -> str | None:
+        """Why this method cannot run on a base of architecture ``arch`` (None: it can). Checked
+        before any base is trained or demo generated; ``bench run --methods all`` skips such
+        methods with this reason."""
+        return None
 
     def make_actor(self, sac_cfg):
         """The actor network, if not the engine's default (``SquashedGaussianActor``): called as
@@ -238,6 +253,9 @@ class Method:
 
     def critic_loss_extra(self, agent, batch: dict, generator: torch.Generator) -> torch.Tensor | float:
         return 0.0
+
+    def ppo_weight(self, rows: dict) -> torch.Tensor | None:
+        return None
 
     def actor_loss(self, agent, batch: dict, default: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
         return default
@@ -358,7 +376,8 @@ class ResidualMethod(BasePolicyMethod):
 _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
              "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
-             "methods.plugins.rot", "methods.plugins.fish", "methods.plugins.sac_finetune")
+             "methods.plugins.rot", "methods.plugins.fish", "methods.plugins.sac_finetune",
+             "methods.plugins.ppo_finetune")
 _discovered = False
 
 
@@ -408,6 +427,19 @@ def load_plugin(path: str | Path) -> dict:
             raise BenchError(f"plugin {path} failed to import: {type(error).__name__}: {error}") from None
     record["methods"] = sorted(n for n, c in _METHODS.items() if c.__module__ == name)
     return record
+
+
+BACKBONES = ("sac", "ppo")
+
+
+def refusal(cls: type[Method], base: str | None, backbone: str = "sac") -> str | None:
+    """Why ``cls`` cannot run with this base architecture and backbone (None: it can)."""
+    if backbone not in BACKBONES:
+        return unknown_choice("backbone", backbone, BACKBONES).args[0]
+    if cls.learns and backbone not in cls.backbones:  # the base alone learns nothing: any backbone's reference
+        hint = " (--set backbone=ppo)" if cls.backbones == ("ppo",) else ""
+        return f"{cls.name} runs on the {' and '.join(cls.backbones)} backbone{hint}, not {backbone}"
+    return cls.refuses_base(base) if cls.uses_base and base is not None else None
 
 
 def get_method(name: str) -> type[Method]:

@@ -64,8 +64,9 @@ def method_demos(method: Method) -> DemoDataset:
 
 
 class OfflineMethod(Method):
-    """A method without a base that mixes the task's demos, as transitions, into its batches
-    (``cfg``: ``OfflineOptions``); RLPD and Cal-QL."""
+    """A method that mixes the task's demos, as transitions, into its batches (``cfg``:
+    ``OfflineOptions``); RLPD and Cal-QL. ``demo_rows`` adds what the method's buffer stores
+    besides (``methods.finetune.BaseActorMethod``: the actor's input windows)."""
 
     def __init__(self, cfg: OfflineOptions, ctx):
         super().__init__(cfg, ctx)
@@ -78,7 +79,10 @@ class OfflineMethod(Method):
     def offline_transitions(self):
         episodes = demo_transitions(method_demos(self), self.spec)
         self.demo_summary = summary(episodes)
-        return episodes
+        return [self.demo_rows(e) for e in episodes]
+
+    def demo_rows(self, episode: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return episode
 
 
 def demo_transitions(dataset: DemoDataset, spec: TaskSpec) -> list[dict[str, torch.Tensor]]:

@@ -5,8 +5,9 @@ rewarded -sum_j P_ij C_ij, with C the cosine cost between its features and a dem
 Sinkhorn's plan between the two uniform distributions (POT; ROT's fixed number of iterations;
 in float64 exp(-C / 0.01) >= 1e-87 needs no log domain), against the demo whose total reward is
 largest; the transition into a frame gets that frame's reward, times a scale s fixed by the first
-episode to 10 / |its total| (ROT's auto scale) unless given. Features are observations z-scored
-with the demos' statistics (a state-based stand-in for the papers' frozen image encoders).
+episode to 10 / |its total| (ROT's auto scale) unless given. Features come from ``encode``
+((T, D) observations -> (T, F)): ROT's target copy of its critic's trunk, FISH's frozen base
+representation; by default observations z-scored with the demos' statistics.
 """
 
 from __future__ import annotations
@@ -41,17 +42,27 @@ class OTOptions(DemoOptions):
 
 
 class OTRewarder:
-    def __init__(self, dataset: DemoDataset, epsilon: float = 0.01, iters: int = 100, scale: float | None = None):
+    def __init__(self, dataset: DemoDataset, epsilon: float = 0.01, iters: int = 100, scale: float | None = None,
+                 encode=None):
         stats = dataset.stats
         self.obs_mean = stats.obs_mean.astype(np.float64)
         self.obs_std = np.maximum(stats.obs_std, 1e-6).astype(np.float64)
-        self.demos = [self._unit(np.concatenate([e.observations, e.final_observation[None]])
-                                 if e.final_observation is not None else e.observations)
-                      for e in dataset.episodes]
+        self.demo_frames = [np.concatenate([e.observations, e.final_observation[None]])
+                            if e.final_observation is not None else e.observations for e in dataset.episodes]
         self.epsilon, self.iters, self.scale = epsilon, iters, scale
+        self.set_encoder(encode)
+
+    def set_encoder(self, encode) -> None:
+        """Use ``encode`` for features from now on (None: z-scored observations); the demos'
+        features are recomputed, earlier episodes keep the rewards they got."""
+        self.encode = encode
+        self.demos = [self._unit(frames) for frames in self.demo_frames]
 
     def _unit(self, obs: np.ndarray) -> np.ndarray:
-        x = (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
+        if self.encode is None:
+            x = (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
+        else:
+            x = np.asarray(self.encode(np.asarray(obs, np.float32)), np.float64)
         return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
 
     def frame_rewards(self, frames: np.ndarray) -> np.ndarray:

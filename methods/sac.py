@@ -60,6 +60,9 @@ class SACConfig:
             (1: SAC's single sample; CQL's max backup: 10).
         fixed_std: None: SAC's learned std; a number: DrQ-v2's fixed-std exploration (ROT, FISH):
             the actor outputs tanh(mean) plus N(0, fixed_std) noise, no entropy term anywhere.
+        critic_trunk: None: the critics read the observation; a width: one shared trunk layer
+            (Linear + LayerNorm + tanh) to that many features first (ROT, whose transport reward
+            is computed on a target copy of it).
         noise_clip: with ``fixed_std``, the noise of the target's and the actor loss's samples is
             clipped to +-noise_clip (DrQ-v2's target smoothing); exploration noise is not.
     """
@@ -91,6 +94,7 @@ class SACConfig:
     target_samples: int = 1
     fixed_std: float | None = None
     noise_clip: float = 0.3
+    critic_trunk: int | None = None
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -112,6 +116,8 @@ class SACConfig:
             raise ValueError(f"target_subset must be in [1, num_critics={self.num_critics}], got {self.target_subset}")
         if (self.fixed_std is not None and self.fixed_std <= 0) or self.noise_clip <= 0:
             raise ValueError("fixed_std and noise_clip must be > 0")
+        if self.critic_trunk is not None and self.critic_trunk < 1:
+            raise ValueError(f"critic_trunk must be >= 1, got {self.critic_trunk}")
         if self.actor_q not in ("min", "mean"):
             raise ValueError(f"actor_q must be min or mean, got {self.actor_q!r}")
 
@@ -193,37 +199,50 @@ class FixedStdActor(nn.Module):
         return action, torch.zeros(len(x), device=x.device)
 
 
+def _frozen_forward(layers, h: torch.Tensor) -> torch.Tensor:
+    """``layers`` applied with detached weights (gradients flow to ``h`` only)."""
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            h = F.linear(h, layer.weight.detach(), layer.bias.detach())
+        elif isinstance(layer, nn.LayerNorm):
+            h = F.layer_norm(h, layer.normalized_shape, layer.weight.detach(), layer.bias.detach(), layer.eps)
+        else:
+            h = layer(h)
+    return h
+
+
 class EnsembleMLP(nn.Module):
     """E independent MLPs on the same input: (B, in) -> (E, B). (A batched ``bmm`` version was
-    no faster on CPU: the update costs the same 84 ms either way at batch 1024.)"""
+    no faster on CPU: the update costs the same 84 ms either way at batch 1024.) With ``trunk``
+    = (obs_dim, features), the input's first obs_dim columns pass first through one shared
+    layer, Linear + LayerNorm + tanh (DrQ-v2's and ROT's critic trunk)."""
 
-    def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...], layer_norm: bool = False):
+    def __init__(self, ensemble: int, in_dim: int, hidden: tuple[int, ...], layer_norm: bool = False,
+                 trunk: tuple[int, int] | None = None):
         super().__init__()
-        self.members = nn.ModuleList(_mlp([in_dim, *hidden, 1], layer_norm) for _ in range(ensemble))
+        member_in = in_dim if trunk is None else in_dim - trunk[0] + trunk[1]
+        self.members = nn.ModuleList(_mlp([member_in, *hidden, 1], layer_norm) for _ in range(ensemble))
         for member in self.members:  # small last layer, as the official code
             nn.init.orthogonal_(member[-1].weight, gain=0.01)
             nn.init.zeros_(member[-1].bias)
+        self.trunk_obs = None if trunk is None else trunk[0]
+        self.trunk = None if trunk is None else nn.Sequential(nn.Linear(*trunk), nn.LayerNorm(trunk[1]), nn.Tanh())
 
     def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         """``frozen``: use detached weights (gradients flow to ``x`` only, as the actor loss needs)."""
+        if self.trunk is not None:
+            features = _frozen_forward(self.trunk, x[:, :self.trunk_obs]) if frozen else self.trunk(x[:, :self.trunk_obs])
+            x = torch.cat([features, x[:, self.trunk_obs:]], -1)
         if not frozen:
             return torch.stack([member(x).squeeze(-1) for member in self.members])
-        outs = []
-        for member in self.members:
-            h = x
-            for layer in member:
-                if isinstance(layer, nn.Linear):
-                    h = F.linear(h, layer.weight.detach(), layer.bias.detach())
-                elif isinstance(layer, nn.LayerNorm):
-                    h = F.layer_norm(h, layer.normalized_shape, layer.weight.detach(), layer.bias.detach(), layer.eps)
-                else:
-                    h = layer(h)
-            outs.append(h.squeeze(-1))
-        return torch.stack(outs)
+        return torch.stack([_frozen_forward(member, x).squeeze(-1) for member in self.members])
 
     def clip_member_grads(self, max_norm: float) -> torch.Tensor:
-        """Clip each member's gradient to ``max_norm`` (as separate critics); no host sync."""
-        return torch.stack([nn.utils.clip_grad_norm_(m.parameters(), max_norm, foreach=True) for m in self.members])
+        """Clip each member's gradient (and the shared trunk's) to ``max_norm``; no host sync."""
+        norms = [nn.utils.clip_grad_norm_(m.parameters(), max_norm, foreach=True) for m in self.members]
+        if self.trunk is not None:
+            nn.utils.clip_grad_norm_(self.trunk.parameters(), max_norm, foreach=True)
+        return torch.stack(norms)
 
 
 class SACAgent(nn.Module):
@@ -240,8 +259,10 @@ class SACAgent(nn.Module):
             self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
         else:
             self.actor = FixedStdActor(actor_in, actor_out, cfg.hidden, cfg.fixed_std, cfg.noise_clip)
-        self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
-        self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm)
+        trunk = None if cfg.critic_trunk is None else (critic_obs, cfg.critic_trunk)
+        self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm, trunk)
+        self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm,
+                                         trunk)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_entropy_coef = nn.Parameter(torch.tensor(math.log(cfg.init_entropy_coef)))
@@ -252,6 +273,10 @@ class SACAgent(nn.Module):
         entropy_lr = cfg.critic_lr if cfg.entropy_lr is None else cfg.entropy_lr
         self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=entropy_lr)
 
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor_optim": self.actor_optim, "critic_optim": self.critic_optim,
+                "entropy_optim": self.entropy_optim}
+
     @property
     def entropy_coef(self) -> torch.Tensor:
         return self.log_entropy_coef.detach().exp()
@@ -261,14 +286,16 @@ class SACAgent(nn.Module):
         return net(torch.cat([obs, action], -1), frozen=frozen)
 
     def update(self, batch: dict[str, torch.Tensor], method, generator: torch.Generator,
-               actor: bool = True) -> dict[str, torch.Tensor]:
+               actor: bool = True, target_samples: int | None = None,
+               entropy_backup: bool | None = None) -> dict[str, torch.Tensor]:
         """One SAC update on ``batch``; the method supplies inputs, the critic action map and
-        optional loss overrides; ``actor`` False updates the critics only. Returns detached loss
-        tensors (no host sync)."""
+        optional loss overrides; ``actor`` False updates the critics only; ``target_samples`` and
+        ``entropy_backup`` override the config's TD target for this update (Cal-QL's offline
+        phase). Returns detached loss tensors (no host sync)."""
         cfg = self.cfg
         beta = self.entropy_coef
         with torch.no_grad():
-            target = self.sac_target(batch, method, beta, generator)
+            target = self.sac_target(batch, method, beta, generator, target_samples, entropy_backup)
         q_data = self.q(batch["obs"], method.critic_action(batch["actor_out"], batch, next_state=False))
         critic_loss = F.mse_loss(q_data, target.expand_as(q_data), reduction="none").mean(1).sum()
         critic_loss = critic_loss + method.critic_loss_extra(self, batch, generator)
@@ -311,13 +338,14 @@ class SACAgent(nn.Module):
         return {"actor_loss": actor_loss.detach(), "entropy_loss": entropy_loss.detach(),
                 "log_prob": log_prob.detach().mean(), "actor_grad_norm": actor_grad.detach()}
 
-    def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor,
-                   generator: torch.Generator) -> torch.Tensor:
+    def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor, generator: torch.Generator,
+                   target_samples: int | None = None, entropy_backup: bool | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')), j over all critics
         or a random ``target_subset`` of them, maxed over ``target_samples`` draws of a'; one gamma per
         decision, so per chunk for chunked bases (as the official code). n-step rows carry their
         own ``discount`` (gamma^m) and reward sum."""
-        k = self.cfg.target_samples
+        k = self.cfg.target_samples if target_samples is None else target_samples
+        entropy_backup = self.cfg.entropy_backup if entropy_backup is None else entropy_backup
         rows = batch if k == 1 else {key: value.repeat_interleave(k, 0) for key, value in batch.items()}
         next_out, next_log_prob = self.actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator,
                                              clip_noise=True)
@@ -326,7 +354,7 @@ class SACAgent(nn.Module):
         if subset is not None and subset < len(q_next):
             q_next = q_next[torch.randperm(len(q_next), generator=generator)[:subset]]
         q_next = q_next.min(0).values
-        if self.cfg.entropy_backup:
+        if entropy_backup:
             q_next = q_next - beta * next_log_prob
         if k > 1:
             q_next = q_next.view(-1, k).max(1).values

@@ -131,6 +131,11 @@ class FrozenPolicy:
         self._queue_pos += active.long()
         return self.norm.unaction(action)
 
+    def push(self, obs: torch.Tensor) -> None:
+        """Advance every env's window by ``obs`` without acting (actors that read the window)."""
+        self._history = self._pushed(self._check(obs))
+        self._fresh[:] = False
+
     def _predict(self, history: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         start = time.perf_counter()
         if self.model.training != self._dropout:  # set per call: policies may share one model

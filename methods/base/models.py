@@ -7,6 +7,14 @@ Every architecture is an ``nn.Module`` working in normalised space with one cont
 - ``predict(obs, generator)``: an action chunk ``(B, act_horizon, A)`` from an observation
   history ``(B, obs_horizon, D)``; ``act_horizon`` is 1 for single-step policies.
 - ``prepare(actions)``: a one-off fit on the dataset's normalised actions (BeT's k-means).
+
+Regression bases (MLP, RNN, CNN, BeT) also expose what the fine-tuning baselines need
+(``methods.finetune``): ``regression_parts(obs) -> (shift, pre)`` with the action, in the
+model's scaled units, ``shift + squash(pre)`` (BeT: its chosen bin's centre and raw offset; the
+others: 0 and the head's output), and ``features(obs)``, the representation under the head
+(BeT: the GPT's last position), FISH's neighbour space. ``HeadOptions`` gives them the Policy
+Decorator paper's "modified" variant (``tab:bet_modified``): a tanh on the regression output,
+trained on actions times ``action_scale`` (scaled back when acting) so that tanh reaches them.
 """
 
 from __future__ import annotations
@@ -65,6 +73,25 @@ def mlp(sizes: list[int], activation: type[nn.Module] = nn.ReLU, dropout: float 
     return nn.Sequential(*layers)
 
 
+@dataclass
+class HeadOptions:
+    """The regression head (the paper's fine-tuning bases, ``tab:bet_modified``).
+
+    Args:
+        tanh_head: squash the regression output with tanh (the "modified" base a fine-tuning
+            actor can start from exactly, no dimension saturated).
+        action_scale: train on (normalised) actions times this and divide predictions by it, so
+            a tanh head reaches every demo action (the paper: Adroit x0.5). 1: unchanged.
+    """
+
+    tanh_head: bool = False
+    action_scale: float = 1.0
+
+    def __post_init__(self):
+        if not 0 < self.action_scale <= 1:
+            raise ValueError(f"model.action_scale must be in (0, 1], got {self.action_scale}")
+
+
 class BaseModel(nn.Module):
     arch_name = ""
     stochastic = False  # does predict() draw random numbers
@@ -73,6 +100,28 @@ class BaseModel(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, config):
         super().__init__()
         self.obs_dim, self.act_dim, self.config = obs_dim, act_dim, config
+        self.tanh_head = bool(getattr(config, "tanh_head", False))
+        self.action_scale = float(getattr(config, "action_scale", 1.0))
+
+    # ---- the regression head's output transform (identity at the defaults, bit for bit) -------
+    def squash(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(x) if self.tanh_head else x
+
+    def scaled(self, actions: torch.Tensor) -> torch.Tensor:
+        """Normalised actions in the units the head is trained on."""
+        return actions * self.action_scale if self.action_scale != 1 else actions
+
+    def unscaled(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions / self.action_scale if self.action_scale != 1 else actions
+
+    def regression_parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(shift, pre), each (B, A): the action at the window's last step is
+        ``unscaled(shift + squash(pre))``."""
+        raise NotImplementedError(f"{self.arch_name} has no regression head")
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, F): the representation the regression head reads at the window's last step."""
+        raise NotImplementedError(f"{self.arch_name} exposes no features")
 
     @property
     def window(self) -> WindowSpec:
@@ -110,7 +159,7 @@ def dropout_archs() -> list[str]:
 # ---- MLP ---------------------------------------------------------------------------------------
 
 @dataclass
-class MLPConfig:
+class MLPConfig(HeadOptions):
     """Args:
     hidden: width of each hidden layer.
     layers: number of hidden layers.
@@ -133,16 +182,23 @@ class MLPPolicy(BaseModel):
         return WindowSpec(obs_horizon=1, act_start=0, act_len=1)
 
     def loss(self, obs, actions):
-        return F.mse_loss(self.net(obs[:, -1]), actions[:, 0])
+        return F.mse_loss(self.squash(self.net(obs[:, -1])), self.scaled(actions[:, 0]))
 
     def predict(self, obs, generator=None):
-        return self.net(obs[:, -1])[:, None]
+        return self.unscaled(self.squash(self.net(obs[:, -1])))[:, None]
+
+    def regression_parts(self, obs):
+        pre = self.net(obs[:, -1])
+        return torch.zeros_like(pre), pre
+
+    def features(self, obs):
+        return self.net[:-1](obs[:, -1])
 
 
 # ---- BC-RNN ------------------------------------------------------------------------------------
 
 @dataclass
-class RNNConfig:
+class RNNConfig(HeadOptions):
     """Args:
     hidden: LSTM hidden size (robomimic's BC-RNN default 400).
     layers: LSTM layers.
@@ -170,17 +226,24 @@ class RNNPolicy(BaseModel):
 
     def loss(self, obs, actions):
         out, _ = self.lstm(obs)
-        return F.mse_loss(self.head(out), actions)
+        return F.mse_loss(self.squash(self.head(out)), self.scaled(actions))
 
     def predict(self, obs, generator=None):
         out, _ = self.lstm(obs)
-        return self.head(out[:, -1])[:, None]
+        return self.unscaled(self.squash(self.head(out[:, -1])))[:, None]
+
+    def regression_parts(self, obs):
+        pre = self.head(self.features(obs))
+        return torch.zeros_like(pre), pre
+
+    def features(self, obs):
+        return self.lstm(obs)[0][:, -1]
 
 
 # ---- CNN ---------------------------------------------------------------------------------------
 
 @dataclass
-class CNNConfig:
+class CNNConfig(HeadOptions):
     """Args:
     channels: width of each temporal convolution.
     history: observations the 1D convolutions run over.
@@ -210,21 +273,25 @@ class CNNPolicy(BaseModel):
     def window(self):
         return WindowSpec(obs_horizon=self.config.history, act_start=0, act_len=1)
 
-    def _forward(self, obs):
+    def features(self, obs):
         h = self.conv(obs.transpose(1, 2))  # (B, C, T)
-        return self.head(torch.cat([h[:, :, -1], h.mean(-1)], dim=-1))
+        return torch.cat([h[:, :, -1], h.mean(-1)], dim=-1)
 
     def loss(self, obs, actions):
-        return F.mse_loss(self._forward(obs), actions[:, 0])
+        return F.mse_loss(self.squash(self.head(self.features(obs))), self.scaled(actions[:, 0]))
 
     def predict(self, obs, generator=None):
-        return self._forward(obs)[:, None]
+        return self.unscaled(self.squash(self.head(self.features(obs))))[:, None]
+
+    def regression_parts(self, obs):
+        pre = self.head(self.features(obs))
+        return torch.zeros_like(pre), pre
 
 
 # ---- Behavior Transformer ----------------------------------------------------------------------
 
 @dataclass
-class BeTConfig:
+class BeTConfig(HeadOptions):
     """Behavior Transformer (paper appendix ``tab:bet_info``; official code notes 2.2).
 
     Args:
@@ -273,18 +340,22 @@ class BeTPolicy(BaseModel):
         return WindowSpec(obs_horizon=k, act_start=-(k - 1), act_len=k)
 
     def prepare(self, actions, generator):
-        self.centers.copy_(kmeans(actions, self.config.clusters, self.config.kmeans_iters, generator))
+        self.centers.copy_(kmeans(self.scaled(actions), self.config.clusters, self.config.kmeans_iters, generator))
 
-    def _heads(self, obs):
+    def _trunk(self, obs):
         t = obs.shape[1]
         h = self.embed(obs) + self.pos[:, :t]
-        h = self.norm(self.gpt(h, mask=self.causal_mask[:t, :t], is_causal=True))
-        out = self.head(h)
+        return self.norm(self.gpt(h, mask=self.causal_mask[:t, :t], is_causal=True))
+
+    def _heads(self, obs):
+        out = self.head(self._trunk(obs))
         k = self.config.clusters
         return out[..., :k], out[..., k:].reshape(*out.shape[:-1], k, self.act_dim)
 
     def loss(self, obs, actions):
+        actions = self.scaled(actions)
         logits, offsets = self._heads(obs)
+        offsets = self.squash(offsets)
         target_bin = torch.cdist(actions, self.centers[None].expand(len(actions), -1, -1)).argmin(-1)
         logp = F.log_softmax(logits, -1).gather(-1, target_bin[..., None]).squeeze(-1)
         focal = -((1 - logp.exp()) ** self.config.focal_gamma * logp).mean()
@@ -293,10 +364,23 @@ class BeTPolicy(BaseModel):
         return focal + self.config.offset_weight * offset_loss
 
     def predict(self, obs, generator=None):
+        shift, pre = self.regression_parts(obs)
+        return self.unscaled(shift + self.squash(pre))[:, None]
+
+    def regression_parts(self, obs):
         logits, offsets = self._heads(obs)
         best = logits[:, -1].argmax(-1)  # the official code's choice: the most likely bin
-        offset = offsets[torch.arange(len(best)), -1, best]
-        return (self.centers[best] + offset)[:, None]
+        return self.centers[best], offsets[torch.arange(len(best)), -1, best]
+
+    def window_parts(self, obs):
+        """(shift, pre), each (B, T, A): the parts at every position of the window (its output
+        window, which ROT's behaviour-cloning term covers)."""
+        logits, offsets = self._heads(obs)
+        best = logits.argmax(-1)
+        return self.centers[best], offsets.gather(-2, best[..., None, None].expand(*best.shape, 1, self.act_dim)).squeeze(-2)
+
+    def features(self, obs):
+        return self._trunk(obs)[:, -1]
 
 
 def kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> torch.Tensor:

@@ -126,6 +126,7 @@ class PolicyDecorator(ResidualMethod):
     description = "residual SAC with bounded residuals and progressive exploration (Yuan et al. 2025)"
     ablations = ABLATIONS
     eval_metrics = ("residual_abs",)
+    backbones = ("sac", "ppo")
 
     def __init__(self, cfg: DecoratorConfig, ctx):
         super().__init__(cfg, ctx)
@@ -177,7 +178,18 @@ class PolicyDecorator(ResidualMethod):
         else:
             action = mask * self.alpha * out + (1 - mask) * base
             stored = action
-        return ActOut(action.view(n, self.chunk, self.act_dim), stored, {"base": base})
+        extras = {"base": base}
+        if self.ctx.backbone == "ppo":  # which decisions executed a residual sample (PPO's policy loss)
+            extras["used"] = mask[:, 0]
+        return ActOut(action.view(n, self.chunk, self.act_dim), stored, extras)
+
+    def extra_fields(self) -> dict[str, int]:
+        return {**super().extra_fields(), **({"used": 0} if self.ctx.backbone == "ppo" else {})}
+
+    def ppo_weight(self, rows):
+        """A masked decision executed the base alone: no residual was sampled, so it carries no
+        policy gradient (its value target still counts)."""
+        return rows["used"] if self.cfg.residual else None
 
     def eval_act(self, obs, mode):
         base, out = self.eval_step(obs, mode)

@@ -401,3 +401,16 @@ def test_a_sweep_asked_for_more_steps_extends_its_done_runs(tmp_path):
     assert [(e["from"], e["to"]) for e in info["extensions"]] == [(300, 600)]
     specs, _ = expand("sac", "adroit/Pen", 1, steps=300, overrides=tiny)  # fewer steps: nothing to do
     assert [o.status for o in LocalPool(1, progress=False).run(specs, out, {})] == ["done"]
+
+
+def test_a_local_sweep_logs_each_running_runs_progress_from_its_own_records(tmp_path, capsys):
+    tiny = ["sac.hidden=[32,32]", "sac.batch_size=32", "sac.learning_starts=100", "sac.training_freq=16",
+            "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=400",
+            "engine.checkpoint_every=400", "engine.log_every=100"]
+    specs, _ = expand("sac", "adroit/Pen", 1, steps=1600, overrides=tiny)
+    assert [o.status for o in LocalPool(1, progress=False, log_every=0.5).run(specs, tmp_path / "s", {})] == ["done"]
+    lines = [line for line in capsys.readouterr().err.splitlines() if " | sac seed=0: " in line]
+    assert lines, "no progress line while the run went on"
+    steps = [int(line.split(" | sac seed=0: ")[1].split("/")[0].replace(",", "")) for line in lines]
+    assert steps == sorted(steps) and steps[-1] > 0 and all("/1,600" in line for line in lines)
+    assert any(", success " in line and ", ETA " in line for line in lines)  # after its first evaluation and log

@@ -8,13 +8,12 @@ import math
 import pytest
 import torch
 
-from bench.rundir import RunFiles
-from bench.training import build_engine, resolve
+from bench.training import resolve
 from methods.offline import mc_returns
 from methods.sac import SACAgent, SACConfig
 from tests.conftest import extended_weights
-from tests.methods.test_online import TINY
-from tests.methods.test_rlpd import DOOR, record_door
+from tests.methods.test_online import TINY, engine_for
+from tests.methods.test_rlpd import DOOR, TANH_BASE, record_door
 
 
 def test_mc_returns_sum_to_the_success_and_value_a_failure_as_its_reward_forever():
@@ -26,9 +25,9 @@ def test_mc_returns_sum_to_the_success_and_value_a_failure_as_its_reward_forever
 
 
 def calql_engine(path, dataset, overrides=(), steps=800):
-    config = resolve(DOOR, "calql", None, seed=0, steps=steps,
-                     overrides=[*TINY, "method.pretrain_updates=24", "method.cql_samples=3", *overrides])
-    return build_engine(config, RunFiles(path / "run"), progress=False, demos=lambda num: dataset)
+    # the tiny base's identity normalisation and one-frame window: the actor reads the observation
+    return engine_for(path, "calql", ["method.pretrain_updates=24", "method.cql_samples=3", *overrides],
+                      steps=steps, demos=dataset, **TANH_BASE)
 
 
 def test_the_conservative_term_by_hand_and_only_on_offline_batches(tmp_path):
@@ -37,10 +36,11 @@ def test_the_conservative_term_by_hand_and_only_on_offline_batches(tmp_path):
     method, agent = engine.method, engine.agent
     torch.manual_seed(4)
     with torch.no_grad():
-        for p in agent.parameters():
+        for p in agent.critic.parameters():
             p.add_(torch.randn_like(p) * 0.3)
+        agent.actor.log_std.fill_(-1.0)
     batch = engine.offline.sample(5, torch.Generator().manual_seed(0))
-    batch["mc_return"] = torch.tensor([-30.0, 400.0, -2.0, 500.0, -1.0])  # two above the near-deterministic actor's -log pi ~ 250
+    batch["mc_return"] = torch.tensor([-30.0, 40.0, -2.0, 50.0, -1.0])  # two above the actor's -log pi ~ 20
     gen = torch.Generator().manual_seed(7)
     got = method.critic_loss_extra(agent, batch, gen)
 
@@ -97,8 +97,6 @@ def test_the_max_backup_takes_the_best_of_k_sampled_next_actions():
 
 def test_the_offline_phase_runs_first_is_evaluated_at_step_0_and_is_not_repeated_on_resume(tmp_path):
     dataset, _ = record_door()
-    config = resolve(DOOR, "calql", None, overrides=TINY)
-    assert config.sac.target_samples == 10 and not config.sac.entropy_backup  # its run defaults
     whole = calql_engine(tmp_path / "whole", dataset)
     whole.run()
     first = whole.eval_rows[0]
@@ -108,3 +106,24 @@ def test_the_offline_phase_runs_first_is_evaluated_at_step_0_and_is_not_repeated
     whole.close()
     assert torch.equal(extended_weights(lambda steps: calql_engine(tmp_path / "part", dataset, steps=steps), 400, 800),
                        weights)  # the offline phase is not repeated
+
+
+def test_the_offline_target_is_cqls_max_backup_and_the_online_one_sacs(tmp_path):
+    dataset, _ = record_door()
+    config = resolve(DOOR, "calql", "mlp", overrides=TINY)
+    assert config.sac.target_samples == 1 and config.sac.entropy_backup  # online: plain SAC
+    engine = calql_engine(tmp_path, dataset)
+    agent, method, seen = engine.agent, engine.method, []
+    plain_target = agent.sac_target
+
+    def spy(batch, method, beta, generator, target_samples=None, entropy_backup=None):
+        seen.append((target_samples, entropy_backup))
+        return plain_target(batch, method, beta, generator, target_samples, entropy_backup)
+
+    agent.sac_target = spy
+    batch = engine.offline.sample(8, torch.Generator().manual_seed(0))
+    method.pretrain_update(agent, batch, torch.Generator().manual_seed(1))
+    online = {k: v for k, v in batch.items() if k != "mc_return"}
+    agent.update(online, method, torch.Generator().manual_seed(1))  # as the engine's online rounds call it
+    assert seen == [(10, False), (None, None)]  # None: the config's, 1 sample with the entropy backup
+    engine.close()

@@ -1,39 +1,37 @@
-"""FISH: the nearest-neighbour base with its anti-repeat rule, the offset composition, and a real
-Door run (VINN at step 0, transport rewards, exact resume)."""
+"""FISH: the original anti-repeat buffer, VINN in the base representation with the offset
+composition, and a real Door run (VINN at step 0, transport rewards, exact resume)."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from bench.rundir import RunFiles
-from bench.training import build_engine, resolve
+from methods.finetune import demo_windows
 from methods.method import EXPLORE
 from methods.plugins.fish import NearestNeighbourBase
 from tests.conftest import extended_weights
-from tests.methods.test_online import TINY
-from tests.methods.test_rlpd import DOOR, record_door
+from tests.methods.test_finetune import BET
+from tests.methods.test_online import engine_for
+from tests.methods.test_rlpd import record_door
 
 
-def test_vinn_takes_the_nearest_frame_but_not_more_than_tolerance_times_in_its_memory():
-    frames = np.array([[0.0], [1.0], [3.0], [10.0]], np.float32)
-    actions = np.array([[0.1], [0.2], [0.3], [0.4]], np.float32)
-    vinn = NearestNeighbourBase(frames, actions, num_envs=2, memory=3, tolerance=1)
-    near_0 = torch.tensor([[0.2], [9.0]])
-    picks = [vinn.act(near_0)[:, 0].tolist() for _ in range(5)]
-    # env 0: frame 0 twice, then frame 1 while frame 0 fills 2 of the last 3, and so on
-    assert [p[0] for p in picks] == np.float32([0.1, 0.1, 0.2, 0.2, 0.1]).tolist()
-    assert [p[1] for p in picks] == np.float32([0.4, 0.4, 0.3, 0.3, 0.4]).tolist()
-    before = [list(r) for r in vinn.recent]
-    vinn.act(near_0[:1], envs=[1], update=False)  # a peek changes nothing
-    assert vinn.recent == before
+def test_the_anti_repeat_rule_follows_fishs_buffer_for_an_agent_stuck_at_one_observation():
+    frames = torch.arange(10, dtype=torch.float32)[:, None]  # demo frames 0..9 on a line
+    actions = np.arange(10, dtype=np.float32)[:, None] / 10
+    vinn = NearestNeighbourBase(frames, actions, num_envs=2, size=3, tolerance=1)
+    stuck = torch.tensor([[-0.5], [9.4]])  # env 0 nearest frame 0, then 1, 2, 3; env 1 from frame 9 down
+    picks = [(vinn.act(stuck) * 10).round().long()[:, 0].tolist() for _ in range(8)]
+    assert [p[0] for p in picks] == [0, 1, 2, 3, 3, 0, 1, 2]  # the original buffer's sequence (methods_spec 4)
+    assert [p[1] for p in picks] == [9, 8, 7, 6, 6, 9, 8, 7]
+    before = [r.state() for r in vinn.rules]
+    vinn.act(stuck[:1], envs=[1], update=False)  # a peek changes nothing
+    assert [r.state() for r in vinn.rules] == before
     vinn.reset(torch.tensor([True, False]))
-    assert vinn.recent[0] == [] and vinn.recent[1] == before[1]
+    assert vinn.rules[0].state() == {"counts": {}, "exempted": []} and vinn.rules[1].state() == before[1]
 
 
-def fish_engine(path, dataset, steps=800):
-    config = resolve(DOOR, "fish", None, seed=0, steps=steps, overrides=TINY)
-    return build_engine(config, RunFiles(path / "run"), progress=False, demos=lambda num: dataset)
+def fish_engine(path, dataset, steps=800, overrides=()):
+    return engine_for(path, "fish", overrides, steps=steps, arch="bet", demos=dataset, **BET)
 
 
 def test_fish_acts_as_vinn_plus_a_bounded_offset_and_resumes_exactly(tmp_path):
@@ -44,8 +42,15 @@ def test_fish_acts_as_vinn_plus_a_bounded_offset_and_resumes_exactly(tmp_path):
     obs = whole.env.reset()
     out = method.act(obs, EXPLORE, 0)
     base = out.extras["base"]
-    expected_base = NearestNeighbourBase(*_demo_arrays(dataset), 2, 3, 1).act(obs)
+    # VINN in the base's representation: the BeT's GPT features of each demo frame's window
+    model, norm = method.base.model, method.base.norm
+    demo_features = torch.cat([model.features(demo_windows(norm.obs(torch.from_numpy(e.observations)), 3))
+                               for e in dataset.episodes]).detach()
+    fresh_windows = norm.obs(obs)[:, None].expand(-1, 3, -1)  # an episode's first window repeats its first frame
+    expected_base = NearestNeighbourBase(demo_features, _demo_arrays(dataset)[1], 2, 3, 1).act(
+        model.features(fresh_windows).detach())
     assert torch.equal(base, expected_base)
+    assert method.resolved()["features"] == 16 and method.resolved()["space"] == "base"
     assert torch.allclose(out.action[:, 0], (base + 0.2 * out.actor_out).clamp(-1, 1))
     assert method.critic_action(out.actor_out, {"base": base}, False).shape == (2, 56)
     whole.close()
@@ -59,6 +64,15 @@ def test_fish_acts_as_vinn_plus_a_bounded_offset_and_resumes_exactly(tmp_path):
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
     assert torch.equal(extended_weights(lambda steps: fish_engine(tmp_path / "part", dataset, steps), 400, 800), weights)
+
+
+def test_fish_in_observation_space_runs_on_z_scored_observations(tmp_path):
+    dataset, _ = record_door()
+    engine = fish_engine(tmp_path, dataset, overrides=["method.space=obs"])
+    obs = np.concatenate([e.observations for e in dataset.episodes])
+    expected = (obs - obs.mean(0)) / np.maximum(obs.std(0), 1e-6)
+    np.testing.assert_allclose(engine.method.vinn.frames.numpy(), expected, rtol=1e-4, atol=1e-4)
+    engine.close()
 
 
 def _demo_arrays(dataset):

@@ -42,13 +42,16 @@ def tiny_base(tmp_path: Path, task: str = DOOR, arch: str = "mlp", seed: int = 0
     return save_checkpoint(tmp_path / f"{arch}.pt", model, stats, spec.id)
 
 
-def engine_for(tmp_path, method, overrides=(), steps=1200, task=DOOR, arch="mlp", ckpt=None, **model_kwargs):
+def engine_for(tmp_path, method, overrides=(), steps=1200, task=DOOR, arch="mlp", ckpt=None, demos=None,
+               **model_kwargs):
+    """A tiny engine on ``tmp_path``; ``demos``: the dataset methods that learn from demos get."""
     config = resolve(task, method, arch, seed=0, steps=steps, overrides=[*TINY, *overrides])
     make_base, chunk = None, 1
     if config.base:
         make_base, chunk, _ = load_base(get_task(task), arch, ckpt or tiny_base(tmp_path, task, arch, **model_kwargs),
                                         config.base_rollout)
-    return build_engine(config, RunFiles(tmp_path / "run"), make_base, chunk, progress=False)
+    return build_engine(config, RunFiles(tmp_path / "run"), make_base, chunk, progress=False,
+                        demos=None if demos is None else lambda num: demos)
 
 
 def read_csv(path):
@@ -470,3 +473,20 @@ def test_n_step_returns_fill_the_buffer_and_resume_exactly(tmp_path):
     assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
     (evals, train), (whole_evals, whole_train) = _comparable(tmp_path / "part" / "run"), _comparable(tmp_path / "whole" / "run")
     assert [r for r in evals if r["env_step"] != "800"] == whole_evals and train == whole_train  # 800: the first budget's end
+
+
+def test_the_residual_example_written_from_residual_method_runs_and_gates_its_residual(tmp_path):
+    from methods.method import load_plugin
+
+    load_plugin(Path(__file__).parents[2] / "examples" / "gated_residual.py")
+    stored = {}
+    for threshold in ("1e9", "0"):  # the gate never opens after the warm-up / always does
+        engine = engine_for(tmp_path / threshold, "gated_residual", [f"method.threshold={threshold}"], steps=600)
+        engine.run()
+        n, starts = len(engine.buffer), engine.sac.learning_starts  # buffer rows: decisions summed over envs
+        assert n == engine.count.decisions
+        out = engine.buffer.data["actor_out"][:n]
+        assert out[:starts].abs().min() > 0  # uniform residuals everywhere while warming up
+        stored[threshold] = out[starts:].abs().sum()
+        engine.close()
+    assert stored["1e9"] == 0 and stored["0"] > 0

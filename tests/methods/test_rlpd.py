@@ -7,15 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from bench.rundir import RunFiles
-from bench.training import build_engine, resolve
+from bench.training import resolve
 from methods.offline import demo_transitions
 from tasks.adroit import _register
 from tasks.dataset import DemoDataset, Episode
 from tasks.errors import BenchError
 from tasks.registry import get_task
 from tests.conftest import extended_weights
-from tests.methods.test_online import TINY
+from tests.methods.test_online import TINY, engine_for
 
 DOOR = "adroit/Door"
 
@@ -87,16 +86,18 @@ def test_demo_transitions_end_at_the_first_success_and_need_a_next_observation()
         demo_transitions(unlabelled, hammer)
 
 
+TANH_BASE = {"tanh_head": True, "action_scale": 0.5}  # the paper's modified base (tab:bet_modified)
+
+
 def rlpd_engine(path, dataset, overrides=(), steps=1200):
-    config = resolve(DOOR, "rlpd", None, seed=0, steps=steps, overrides=[*TINY, *overrides])
-    return build_engine(config, RunFiles(path / "run"), progress=False, demos=lambda num: dataset)
+    return engine_for(path, "rlpd", overrides, steps=steps, demos=dataset, **TANH_BASE)
 
 
 def test_rlpd_draws_half_of_every_batch_from_the_demos_and_resumes_exactly(tmp_path):
     dataset, _ = record_door()
-    config = resolve(DOOR, "rlpd", None, steps=1200, overrides=TINY)
+    config = resolve(DOOR, "rlpd", "mlp", steps=1200, overrides=TINY)
     assert config.sac.critic_layer_norm and not config.sac.entropy_backup  # its run defaults
-    assert resolve(DOOR, "rlpd", None, overrides=["sac.critic_layer_norm=False"]).sac.critic_layer_norm is False
+    assert resolve(DOOR, "rlpd", "mlp", overrides=["sac.critic_layer_norm=False"]).sac.critic_layer_norm is False
     whole = rlpd_engine(tmp_path / "whole", dataset)
     assert len(whole.offline) == 48 and whole.offline.data["terminated"].sum() == 1
     assert sorted(whole.offline.data["reward"].unique().tolist()) == [-1.0, 0.0]  # shifted like online rewards

@@ -1,5 +1,6 @@
-"""ROT: the fixed-std actor, the optimal-transport reward against a hand-written Sinkhorn, the
-soft Q-filter, and a real Door run (BC phase, relabelled episodes, exact resume)."""
+"""ROT: the fixed-std actor, the optimal-transport reward against a hand-written Sinkhorn and its
+auto scale on a hand case, the soft Q-filter on sampled actions, and real Door runs (the base
+fine-tuned on rewards from its critic trunk, a fresh actor cloned first, exact resume)."""
 
 from __future__ import annotations
 
@@ -9,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from bench.rundir import RunFiles
-from bench.training import build_engine, resolve
+from bench.training import resolve
+from methods.ot_reward import OTRewarder
 from methods.sac import FixedStdActor, SACConfig
 from tasks.dataset import DemoDataset, Episode
 from tasks.errors import BenchError
 from tests.conftest import extended_weights
-from tests.methods.test_online import TINY
-from tests.methods.test_rlpd import DOOR, record_door
+from tests.methods.test_finetune import BET
+from tests.methods.test_online import TINY, engine_for
+from tests.methods.test_rlpd import DOOR, TANH_BASE, record_door
 
 
 def test_the_fixed_std_actor_explores_with_its_std_and_clips_only_where_asked():
@@ -49,18 +51,17 @@ def sinkhorn_by_hand(cost: np.ndarray, epsilon: float, iters: int) -> np.ndarray
     return u[:, None] * kernel * v[None]
 
 
-def rot_engine(path, dataset, overrides=(), steps=800):
-    config = resolve(DOOR, "rot", None, seed=0, steps=steps, overrides=[*TINY, "method.bc_updates=200", *overrides])
-    return build_engine(config, RunFiles(path / "run"), progress=False, demos=lambda num: dataset)
+def rot_engine(path, dataset, overrides=(), steps=800, arch="bet"):
+    kwargs = BET if arch == "bet" else {}
+    return engine_for(path, "rot", ["sac.critic_trunk=8", "method.trunk_refresh=400", *overrides], steps=steps,
+                      arch=arch, demos=dataset, **kwargs, **TANH_BASE)
 
 
-def test_the_ot_reward_is_sinkhorns_cost_against_the_closest_demo(tmp_path):
+def test_the_ot_reward_is_sinkhorns_cost_against_the_closest_demo():
     dataset, _ = record_door()
-    engine = rot_engine(tmp_path, dataset)
-    method = engine.method
+    rewarder = OTRewarder(dataset)  # default features: z-scored observations
     demo = dataset.episodes[0]
     frames = np.concatenate([demo.observations, demo.final_observation[None]])
-    rewarder = method.rewarder
     own = rewarder.frame_rewards(frames)
     other = rewarder.frame_rewards(frames + np.random.default_rng(0).normal(0, 1.0, frames.shape))
     assert own.sum() > other.sum()  # a demo's own states are the cheapest to transport
@@ -73,53 +74,87 @@ def test_the_ot_reward_is_sinkhorns_cost_against_the_closest_demo(tmp_path):
         rewards = -(sinkhorn_by_hand(cost, 0.01, 100) * cost).sum(1)
         expected = rewards if expected is None or rewards.sum() > expected.sum() else expected
     np.testing.assert_allclose(own, expected, rtol=1e-6, atol=1e-9)
-    engine.close()
 
 
-def test_the_q_filter_weighs_bc_by_where_the_critic_prefers_the_bc_actor(tmp_path):
+def test_the_auto_scale_makes_the_first_episode_total_10_on_a_hand_case():
+    # demo features e1, e2; an episode at e1 twice: cost [[0, 1], [0, 1]], half the mass must move
+    # at cost 1, a quarter from each frame: frame rewards -0.25, -0.25, total -0.5, scale 10 / 0.5
+    e1, e2 = np.eye(2, dtype=np.float32)
+    demo = Episode(np.stack([e1]), np.zeros((1, 1), np.float32), np.zeros(1, np.float32), final_observation=e2)
+    rewarder = OTRewarder(DemoDataset([demo]), encode=lambda x: x)
+    np.testing.assert_allclose(rewarder.frame_rewards(np.stack([e1, e1])), [-0.25, -0.25], atol=1e-6)
+    rows = {"obs": torch.from_numpy(e1[None]), "next_obs": torch.from_numpy(e1[None]), "reward": torch.zeros(1)}
+    out = rewarder.relabel(rows)
+    assert rewarder.scale == pytest.approx(20.0, rel=1e-5)
+    assert out["reward"].tolist() == pytest.approx([-5.0], rel=1e-5)  # the transition into frame 1
+
+
+def test_the_q_filter_compares_sampled_clipped_actions_of_the_bc_and_learned_actors(tmp_path):
     dataset, _ = record_door()
-    engine = rot_engine(tmp_path, dataset)
+    engine = rot_engine(tmp_path, dataset, arch="mlp")
     method, agent = engine.method, engine.agent
-    batch = {"obs": torch.randn(64, 39) * 0.1}
-    method.actor_loss(agent, batch, torch.tensor(0.0), None)  # the first call freezes the BC actor
+    obs = torch.randn(64, 39) * 0.1
+    batch = {"obs": obs, "window": obs}  # the tiny base: identity normalisation, one-frame window
+    method.actor_loss(agent, batch, torch.tensor(0.0), None)  # the first call freezes pi_BC (the base)
     with torch.no_grad():
-        agent.actor.mean.bias.add_(0.5)  # move the learned actor away from it
-        q_bc = agent.q(batch["obs"], method.bc_actor(batch["obs"], deterministic=True)[0]).min(0).values
-        q_pi = agent.q(batch["obs"], agent.actor(batch["obs"], deterministic=True)[0]).min(0).values
+        for name, p in agent.actor.named_parameters():
+            if "lora_B" in name:
+                p.add_(torch.randn_like(p) * 0.3)  # move the learned actor away from it
     default = torch.tensor(-2.0)
     gen = method.generator.get_state()
     loss = method.actor_loss(agent, batch, default, None)
-    lam = (q_bc > q_pi).float().mean()
     method.generator.set_state(gen)
+    with torch.no_grad():
+        a_bc, _ = method.bc_actor(obs, method.generator, clip_noise=True)
+        a_pi, _ = agent.actor(obs, method.generator, clip_noise=True)
+        lam = (agent.q(obs, a_bc).min(0).values > agent.q(obs, a_pi).min(0).values).float().mean()
     nll = method._demo_nll(agent, 64)
     assert method._lambda == lam and 0 < lam < 1
     assert loss.item() == pytest.approx(((1 - lam) * default + 0.03 * lam * nll).item(), rel=1e-6)
     engine.close()
 
 
-def test_rot_clones_first_rewards_episodes_by_transport_and_resumes_exactly(tmp_path):
-    recorded, _ = record_door()
-    # actions a function of the state, so that cloning them can succeed
-    dataset = DemoDataset([Episode(e.observations, np.tanh(3 * e.observations[:, :28]), e.rewards,
-                                   final_observation=e.final_observation) for e in recorded.episodes])
-    config = resolve(DOOR, "rot", None, overrides=TINY)
+def test_rot_fine_tunes_the_base_on_transport_rewards_from_its_critic_trunk_and_resumes_exactly(tmp_path):
+    dataset, _ = record_door()
+    config = resolve(DOOR, "rot", "bet", overrides=TINY)
     assert config.sac.fixed_std == 0.1 and config.sac.n_step == 3 and not config.sac.entropy_backup
+    assert config.sac.critic_trunk == 50
     with pytest.raises(BenchError, match="fixed-std actor"):
-        rot_engine(tmp_path / "sac", recorded, ["sac.fixed_std=null"])
+        rot_engine(tmp_path / "sac", dataset, ["sac.fixed_std=null"])
     whole = rot_engine(tmp_path / "whole", dataset)
-    demo_obs, demo_act = whole.method.demo_obs, whole.method.demo_act
-    with torch.no_grad():
-        before = (whole.agent.actor(demo_obs, deterministic=True)[0] - demo_act).pow(2).mean()
+    method = whole.method
+    assert method.demo_act.shape[1:] == (3, 28)  # the BC term covers BeT's whole output window
     whole.run()
-    assert whole.eval_rows[0]["updates"] == 200  # step 0 evaluates the BC actor
+    assert whole.eval_rows[0]["policy"] == "base" and whole.eval_rows[0]["updates"] == 0  # no BC phase
+    assert method.bc_actor is not None and method.trunk_target is not None
+    # the reward's features are the target critic trunk's copy, not the observations
+    frames = dataset.episodes[0].observations[:4]
     with torch.no_grad():
-        after = (whole.method.bc_actor(demo_obs, deterministic=True)[0] - demo_act).pow(2).mean()
-    assert after < 0.5 * before
+        expected = method.trunk_target(torch.from_numpy(frames)).numpy()
+    np.testing.assert_allclose(method.rewarder.encode(frames), expected)
+    assert method._refreshed_at >= 400  # refreshed at least once after the first episodes
     rewards = whole.buffer.data["reward"][:len(whole.buffer)]
     assert (rewards <= 0).all() and not torch.isin(rewards, torch.tensor([0.0, -1.0])).all()  # transport, not success
     assert len(whole.buffer) == whole.count.decisions  # every held episode stored once, cut ones too
-    assert whole.method.rewarder.scale > 0 and math.isfinite(whole.method.rewarder.scale)
+    assert method.rewarder.scale > 0 and math.isfinite(method.rewarder.scale)
     weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
     whole.close()
     assert torch.equal(extended_weights(lambda steps: rot_engine(tmp_path / "part", dataset, steps=steps), 400, 800),
                        weights)
+
+
+def test_rot_with_a_fresh_actor_clones_the_demos_first(tmp_path):
+    recorded, _ = record_door()
+    # actions a function of the state, so that cloning them can succeed
+    dataset = DemoDataset([Episode(e.observations, np.tanh(3 * e.observations[:, :28]), e.rewards,
+                                   final_observation=e.final_observation) for e in recorded.episodes])
+    engine = rot_engine(tmp_path, dataset, ["method.actor=fresh", "method.bc_updates=200"], arch="mlp")
+    demo_in, demo_act = engine.method.demo_in, engine.method.demo_act[:, -1]
+    with torch.no_grad():
+        before = (engine.agent.actor(demo_in, deterministic=True)[0] - demo_act).pow(2).mean()
+    engine.run()
+    assert engine.eval_rows[0]["updates"] == 200 and engine.eval_rows[0]["policy"] == "learned"
+    with torch.no_grad():
+        after = (engine.method.bc_actor(demo_in, deterministic=True)[0] - demo_act).pow(2).mean()
+    assert after < 0.5 * before
+    engine.close()

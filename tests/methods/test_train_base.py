@@ -158,3 +158,32 @@ def test_training_is_deterministic_for_a_seed(capsys, door_file):
     assert len(state) > 10 and state.keys() == state_again.keys()
     assert all(torch.equal(state[k], state_again[k]) for k in state)
     assert again["best_eval_success"] == first["best_eval_success"]
+
+
+def test_two_processes_asking_for_one_base_train_it_once_and_a_stale_partial_is_cleaned(door_file, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, BENCH_DATA=str(tmp_path / "data"))
+    command = [sys.executable, "-m", "bench.cli", "train-base", "adroit/Door", "--arch", "mlp", "--demos",
+               str(door_file), "--json", *TINY, "--set", "optim.steps=60", "--set", "eval.every=30"]
+    spec = get_task("adroit/Door")
+    from bench.bases import dataset_fingerprint
+    from tasks.demos import obtain
+
+    key = run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=60", "eval.every=30", "eval.episodes=2",
+                                                              "eval.final_episodes=3", "eval.envs=2"], 0),
+                  dataset_fingerprint(obtain(spec, from_path=door_file).dataset))
+    store = tmp_path / "data" / "base" / "adroit" / "Door" / "mlp"
+    (store / f"{key}.partial").mkdir(parents=True)
+    (store / f"{key}.partial" / "junk").write_text("a killed trainer's")
+    procs = [subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-500:] for _, err in outs]
+    results = [json.loads(out) for out, _ in outs]
+    assert results[0]["checkpoint"] == results[1]["checkpoint"] and Path(results[0]["run_dir"]).name == key
+    assert sorted(r["cached"] for r in results) == [False, True]  # trained once, found once
+    assert sum("waiting for it" in err for _, err in outs) == 1
+    assert not (store / f"{key}.partial").exists() and not (store / key / "junk").exists()
