@@ -4,10 +4,16 @@
 seed=<k>/`` with ``run.json`` and ``eval.csv``) into rows (task, method, variant, seed, status,
 env_step, metric, value). ``align`` makes the evaluation grid of each (task, method, variant)
 cell rectangular, truncating to the steps all its seeds have and saying what it dropped.
+
+Runs whose resolved configs differ never share a row: where one (task, method, variant) holds
+runs of several configs (a results root with several sweeps, such as the quickstart's and a
+study's), each config becomes its own variant, ``VARIANT@<config hash>``, and a warning says so.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import sys
 from pathlib import Path
 
@@ -41,6 +47,45 @@ def variant_order(variant: str) -> tuple:
 
 RUN_COLUMNS = ["task", "method", "variant", "seed", "status", "error", "evals", "last_step", "run_dir"]
 
+def _section_defaults(method: str | None) -> dict[str, dict]:
+    """Each config section's current defaults, JSON-normalised (a stored run lacks the options
+    added after it ran, which is the same as their defaults)."""
+    from methods.config import to_dict
+    from methods.engine import EngineConfig
+    from methods.method import get_method
+    from methods.ppo import PPOConfig
+    from methods.sac import SACConfig
+
+    defaults = {"engine": EngineConfig(), "sac": SACConfig(), "ppo": PPOConfig()}
+    try:
+        defaults["method"] = get_method(method).Config()
+    except Exception:  # a plugin's method that is not loaded: compare its options as stored
+        pass
+    return {name: json.loads(json.dumps(to_dict(value), default=str)) for name, value in defaults.items()}
+
+
+def config_hash(stored: dict) -> str | None:
+    """A run's resolved config (config.json) without its seed, its budget and options at their
+    defaults, as a short hash; None if absent."""
+    config = json.loads(json.dumps(stored.get("config") or {}, default=str))
+    if not config:
+        return None
+    config.pop("seed", None)
+    # the budget is not part of it: a run extended to more steps continues exactly as one asked
+    # for them from the start, so a shorter run is a longer one's beginning (``align`` truncates)
+    config.get("engine", {}).pop("total_steps", None)
+    if config.get("backbone", "sac") == "sac":
+        config.pop("ppo", None)  # the settings of a core the run does not use
+    for key, default in (("backbone", "sac"), ("base_rollout", None)):  # top-level options added later
+        if config.get(key, default) == default:
+            config.pop(key, None)
+    for name, defaults in _section_defaults(config.get("method_name")).items():
+        section = config.get(name)
+        if isinstance(section, dict):
+            config[name] = {k: v for k, v in section.items() if k not in defaults or defaults[k] != v}
+    payload = {"config": config, "base_checkpoint": stored.get("base_checkpoint")}
+    return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:6]
+
 
 def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
     """(run row, its checked evaluation rows) for every run directory under ``root`` and every
@@ -57,7 +102,7 @@ def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
                       "variant": run_dir.parent.name, "seed": info.get("seed", identity[3]),
                       "status": state.status, "error": state.error, "evals": len(evals),
                       "last_step": int(float(evals[-1]["env_step"])) if evals else None,
-                      "run_dir": str(run_dir)}, evals))
+                      "run_dir": str(run_dir), "config": config_hash(state.config)}, evals))
     seen = {Path(row["run_dir"]) for row, _ in runs}
     try:
         manifest = rundir.read_sweep(root)["runs"]
@@ -69,7 +114,26 @@ def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
         if run_dir not in seen:
             runs.append(({"task": entry["task"], "method": entry["method"], "variant": entry["variant"],
                           "seed": entry["seed"], "status": "pending", "error": None, "evals": 0, "last_step": None,
-                          "run_dir": str(run_dir)}, []))
+                          "run_dir": str(run_dir), "config": None}, []))
+    return _split_configs(runs)
+
+
+def _split_configs(runs: list[tuple[dict, list[dict]]], warn=print) -> list[tuple[dict, list[dict]]]:
+    """Give each config of a (task, method, variant) holding several its own variant name."""
+    configs: dict[tuple, dict[str, int]] = {}
+    for row, _ in runs:
+        if row["config"] is not None:
+            cell = configs.setdefault((row["task"], row["method"], row["variant"]), {})
+            cell[row["config"]] = cell.get(row["config"], 0) + 1
+    for (task, method, variant), cell in configs.items():
+        if len(cell) > 1:
+            parts = ", ".join(f"{variant}@{h} ({n} run{'s' * (n > 1)})" for h, n in sorted(cell.items()))
+            warn(f"warning: {task} {method} {variant}: runs of {len(cell)} different configs, kept apart as "
+                 f"{parts}", file=sys.stderr)
+    for row, _ in runs:
+        cell = configs.get((row["task"], row["method"], row["variant"]), {})
+        if len(cell) > 1 and row["config"] is not None:
+            row["variant"] = f"{row['variant']}@{row['config']}"
     return runs
 
 

@@ -414,3 +414,21 @@ def test_a_local_sweep_logs_each_running_runs_progress_from_its_own_records(tmp_
     steps = [int(line.split(" | sac seed=0: ")[1].split("/")[0].replace(",", "")) for line in lines]
     assert steps == sorted(steps) and steps[-1] > 0 and all("/1,600" in line for line in lines)
     assert any(", success " in line and ", ETA " in line for line in lines)  # after its first evaluation and log
+
+
+def test_runs_of_two_sweeps_that_share_keys_but_not_configs_never_share_a_row(tmp_path, capsys):
+    steps = np.array([0, 100, 200])
+    for sweep, lr, final in (("quick", 3e-4, 0.9), ("study", 1e-4, 0.5)):
+        for seed in range(2):
+            run = tmp_path / sweep / "adroit/Door/policy_decorator/bet" / f"seed={seed}"
+            write_run(run, "adroit/Door", "policy_decorator", seed, np.array([0.4, 0.6, final]), steps)
+            config = json.loads((run / "config.json").read_text())
+            config["config"].update(method_name="policy_decorator", seed=seed, sac={"actor_lr": lr})
+            (run / "config.json").write_text(json.dumps(config))
+    frame = summary(load_results(tmp_path))
+    assert len(frame) == 2 and set(frame.seeds) == {2}
+    assert sorted(frame.final_mean.round(2)) == [0.5, 0.9]  # not their mean over 4 "seeds"
+    assert all(v.startswith("bet@") for v in frame.variant)
+    assert "runs of 2 different configs, kept apart as bet@" in capsys.readouterr().err
+    one = summary(load_results(tmp_path / "study"))  # one sweep alone keeps its plain variant name
+    assert list(one.variant) == ["bet"] and list(one.seeds) == [2]
