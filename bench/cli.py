@@ -354,8 +354,11 @@ def cmd_plot(args) -> int:
 
 def cmd_table(args) -> int:
     from bench.results import load_results
-    from bench.tables import curves, render, render_curves, summary
+    from bench.tables import curves, render, render_curves, render_timing, summary, timing
 
+    if args.timing:
+        print(render_timing(timing(args.results), args.format), end="")
+        return 0
     table = load_results(args.results)
     if args.curves:
         print(render_curves(curves(table, metric=args.metric), args.format), end="")
@@ -512,6 +515,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
     p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
+    p.add_argument("--timing", action="store_true",
+                   help="wall-clock seconds per 1k env steps per method, from the done runs' records, instead")
     p.add_argument("--last", type=int, default=1,
                    help="a run's final value is the mean of its last K evaluations (default 1: the final one)")
     p.set_defaults(func=cmd_table)

@@ -5,10 +5,12 @@ markdown, LaTeX, CSV or JSON."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from bench import rundir
 from bench.results import align, variant_order
 from tasks.errors import BenchError
 
@@ -96,3 +98,64 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
     return _markdown(pretty)
+
+
+def timing(root, warn=print) -> pd.DataFrame:
+    """Wall-clock cost per (task, method, variant) from the done runs' own records (run.json's
+    summary): seconds per 1k env steps, mean and std over seeds, split into collecting (env and
+    base), updating and evaluating, and the env-steps/s of the training loop; with the CPU model
+    the runs recorded. Runs that shared a machine with others are timed as they ran."""
+    from bench.results import _scan
+
+    rows = []
+    for run, _ in _scan(root):
+        if run["status"] != "done":
+            continue
+        info = rundir.read_json(Path(run["run_dir"]) / rundir.INFO)
+        summary = info.get("summary") or {}
+        steps, wall = summary.get("env_steps"), summary.get("wall_time")
+        if not steps or wall is None:
+            continue
+        seconds = summary.get("seconds", {})
+        rows.append({"task": run["task"], "method": run["method"], "variant": run["variant"],
+                     "s_per_1k": 1000 * wall / steps,
+                     **{f"{k}_per_1k": 1000 * seconds.get(k, 0.0) / steps for k in ("collect", "update", "eval")},
+                     "loop_sps": summary.get("env_steps_per_s"),
+                     "cpu": (info.get("provenance") or {}).get("cpu", "?")})
+    if not rows:
+        raise BenchError(f"no done runs with a recorded wall time under {root}")
+    frame = pd.DataFrame(rows)
+    cols = ["s_per_1k", "collect_per_1k", "update_per_1k", "eval_per_1k", "loop_sps"]
+    grouped = frame.groupby(["task", "method", "variant"])
+    out = grouped[cols].mean()
+    out.insert(0, "seeds", grouped.size())
+    out.insert(2, "s_per_1k_std", grouped["s_per_1k"].std(ddof=0))
+    out["cpu"] = grouped["cpu"].agg(lambda c: ", ".join(sorted(set(c))))
+    out = out.reset_index()
+    order = sorted(range(len(out)), key=lambda i: (out.task[i], out.method[i], variant_order(out.variant[i])))
+    return out.iloc[order].reset_index(drop=True)
+
+
+def render_timing(frame: pd.DataFrame, fmt: str) -> str:
+    if fmt == "json":
+        return json.dumps(frame.to_dict(orient="records"), indent=2)
+    if fmt == "csv":
+        return frame.to_csv(index=False)
+    pretty = pd.DataFrame({
+        "task": frame.task, "method": frame.method, "variant": frame.variant, "n": frame.seeds,
+        "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
+        "collect": frame.collect_per_1k.map("{:.1f}".format), "update": frame.update_per_1k.map("{:.1f}".format),
+        "eval": frame.eval_per_1k.map("{:.1f}".format), "loop env-steps/s": frame.loop_sps.map("{:.0f}".format),
+        "cpu": frame.cpu,
+    })
+    ref = frame[frame.method == "policy_decorator"]
+    if fmt == "latex":
+        return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
+    text = _markdown(pretty)
+    if len(ref):
+        base = float(ref.s_per_1k.mean())
+        ratios = [f"{m}: {float(g.s_per_1k.mean()) / base:.2f}x" for m, g in frame.groupby("method")
+                  if m not in ("policy_decorator", "base")]
+        if ratios:
+            text += "\nwall-clock per env step relative to policy_decorator: " + ", ".join(ratios) + "\n"
+    return text

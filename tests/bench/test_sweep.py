@@ -432,3 +432,24 @@ def test_runs_of_two_sweeps_that_share_keys_but_not_configs_never_share_a_row(tm
     assert "runs of 2 different configs, kept apart as bet@" in capsys.readouterr().err
     one = summary(load_results(tmp_path / "study"))  # one sweep alone keeps its plain variant name
     assert list(one.variant) == ["bet"] and list(one.seeds) == [2]
+
+
+def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_path):
+    from bench.tables import render_timing, timing
+
+    steps = np.array([0, 100, 200])
+    for method, walls in (("policy_decorator", (10.0, 14.0)), ("sac_finetune", (30.0, 30.0))):
+        for seed, wall in enumerate(walls):
+            run = tmp_path / "adroit/Pen" / method / "mlp" / f"seed={seed}"
+            write_run(run, "adroit/Pen", method, seed, np.array([0.5, 0.6, 0.7]), steps)
+            info = json.loads((run / "run.json").read_text())
+            info.update(summary={"env_steps": 2000, "wall_time": wall, "env_steps_per_s": 150.0,
+                                 "seconds": {"collect": 2.0, "update": wall - 4.0, "eval": 2.0}},
+                        provenance={"cpu": "Test CPU"})
+            (run / "run.json").write_text(json.dumps(info))
+    frame = timing(tmp_path)
+    pd_row = frame[frame.method == "policy_decorator"].iloc[0]
+    assert pd_row.seeds == 2 and pd_row.s_per_1k == pytest.approx(6.0) and pd_row.s_per_1k_std == pytest.approx(1.0)
+    assert pd_row.update_per_1k == pytest.approx(4.0) and pd_row.cpu == "Test CPU"
+    text = render_timing(frame, "markdown")
+    assert "6.0 ± 1.0" in text and "sac_finetune: 2.50x" in text
