@@ -368,6 +368,26 @@ def cmd_table(args) -> int:
     return 0
 
 
+def cmd_smoothness(args) -> int:
+    from pathlib import Path
+
+    from bench.smoothness import smoothness, summarise
+    from bench.tables import _markdown
+
+    if args.episodes < 1:
+        raise BenchError(f"--episodes must be >= 1, got {args.episodes}")
+    episodes = smoothness(Path(args.results), args.episodes, base=not args.no_base,
+                          progress=lambda m: print(m, file=sys.stderr, flush=True))
+    frame = summarise(episodes)
+    if args.json:
+        _json_out.write(json.dumps(frame.to_dict(orient="records"), indent=2) + "\n")
+        return 0
+    pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
+                          jerk=frame.jerk.map("{:.4f}".format))
+    print(_markdown(pretty), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from bench.training import PROFILES, base_archs
     from methods.method import all_ablations, list_methods
@@ -520,6 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--last", type=int, default=1,
                    help="a run's final value is the mean of its last K evaluations (default 1: the final one)")
     p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("smoothness", help="action smoothness (first difference, jerk) of stored policies")
+    p.add_argument("results", help="a results directory; every done run with a checkpoint is rolled out")
+    p.add_argument("--episodes", type=int, default=50, help="fixed-seed episodes per policy (default 50)")
+    p.add_argument("--no-base", action="store_true", help="leave out the base alone")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_smoothness)
 
     p = sub.add_parser("quickstart", help="the default job: a Pen base trained, then improved by Policy Decorator")
     p.add_argument("--demos", default=None, help="a local Pen demonstration file instead of the Minari download")

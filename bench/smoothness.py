@@ -1,0 +1,167 @@
+"""Smoothness of stored policies, the paper's qualitative claim made a number ("our refined
+approach exhibits significantly smoother behavior" than RL policies).
+
+``bench smoothness DIR`` rolls out every done run's final policy (its last checkpoint, read only)
+and, once per base checkpoint, the base alone, on the evaluation's fixed seeds, and reports per
+episode the mean squared first difference of the actions, ||a_{t+1} - a_t||^2, and the action
+jerk, the mean squared second difference ||a_{t+2} - 2 a_{t+1} + a_t||^2 (both averaged over
+time steps and action dims), with success. Checkpoints are not in git: a study's README says how
+to regenerate them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from bench import rundir
+from tasks.errors import BenchError
+
+
+class ReadOnlyStore:
+    """A run directory's checkpoint for the engine to resume from; nothing is written back."""
+
+    def __init__(self, run_dir: Path):
+        self.files = rundir.RunFiles(run_dir)
+
+    def load_checkpoint(self):
+        return self.files.load_checkpoint()
+
+    def write_evals(self, rows) -> None:
+        pass
+
+    def write_train(self, rows) -> None:
+        pass
+
+    def save_checkpoint(self, state) -> None:
+        pass
+
+
+def action_differences(actions: np.ndarray) -> tuple[float, float]:
+    """(mean squared first difference, mean squared second difference) of one episode's (T, A)
+    actions; NaN where the episode is too short."""
+    first = np.diff(actions, axis=0)
+    second = np.diff(actions, n=2, axis=0)
+    return (float((first ** 2).mean()) if len(first) else float("nan"),
+            float((second ** 2).mean()) if len(second) else float("nan"))
+
+
+def recorded_rollouts(engine, mode: str, episodes: int) -> list[dict]:
+    """Per episode: success, length and the two action differences, from one evaluation of
+    ``mode`` on the engine's fixed seeds."""
+    method = engine.method
+    n = engine.eval_env.num_envs
+    current: list[list[np.ndarray]] = [[] for _ in range(n)]
+    finished: list[list[np.ndarray]] = [[] for _ in range(n)]
+    act, reset = method.eval_act, method.reset_eval
+
+    def recording_act(obs, m):
+        out = act(obs, m)
+        for i in range(n):
+            current[i].append(out[i].detach().clamp(-1, 1).numpy().copy())  # what the env executes
+        return out
+
+    def recording_reset(mask):
+        for i in torch.nonzero(mask).flatten().tolist():
+            if current[i]:
+                finished[i].append(np.stack(current[i]))
+            current[i] = []
+        reset(mask)
+
+    method.eval_act, method.reset_eval = recording_act, recording_reset
+    try:
+        result = engine.evaluate(mode, episodes)
+    finally:
+        method.eval_act, method.reset_eval = act, reset
+    for i in range(n):
+        if current[i]:
+            finished[i].append(np.stack(current[i]))
+    rows, taken = [], [0] * n
+    for ep in result.episodes:  # each env's episodes finish in the order they were started
+        i = ep.env_index
+        actions = finished[i][taken[i]][:ep.length]
+        taken[i] += 1
+        first, jerk = action_differences(actions)
+        rows.append({"success": float(ep.success_once), "length": ep.length, "first_diff": first, "jerk": jerk})
+    return rows
+
+
+def _overrides(config: dict) -> list[str]:
+    """``--set`` strings that resolve the stored config again."""
+    out = []
+    for section in ("engine", "sac", "ppo", "method"):
+        for key, value in (config.get(section) or {}).items():
+            text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
+            out.append(f"{section}.{key}={text}")
+    for key in ("backbone", "base_rollout"):
+        if key in config and config[key] is not None:
+            out.append(f"{key}={config[key]}")
+    return out
+
+
+def engine_from_run(run_dir: Path, eval_episodes: int):
+    """The engine of a stored run, resumed from its last checkpoint, writing nothing."""
+    from bench.training import build_engine, load_base, resolve
+    from tasks.registry import get_task
+
+    stored = rundir.read_json(run_dir / rundir.CONFIG)
+    info = rundir.read_json(run_dir / rundir.INFO)
+    config = stored["config"]
+    resolved = resolve(config["task"], config["method_name"], config["base"], config["seed"],
+                       config["base_profile"], overrides=_overrides(config) + [f"engine.eval_episodes={eval_episodes}"])
+    make_base, chunk = None, 1
+    if resolved.base:
+        checkpoint = stored.get("base_checkpoint")
+        if not checkpoint or not Path(checkpoint).exists():
+            raise BenchError(f"{run_dir}: its base checkpoint is not on this machine ({checkpoint})")
+        make_base, chunk, _ = load_base(get_task(resolved.task), resolved.base, checkpoint, resolved.base_rollout)
+    demos = None
+    if stored.get("demos"):
+        from bench.bases import task_demos
+
+        path = stored["demos"]
+        demos = lambda num: task_demos(get_task(resolved.task), resolved.base_profile, path, num_demos=num,  # noqa: E731
+                                       progress=False).dataset
+    engine = build_engine(resolved, ReadOnlyStore(run_dir), make_base, chunk, progress=False, demos=demos)
+    if not engine.resume():
+        engine.close()
+        raise BenchError(f"{run_dir}: no checkpoint to roll out (checkpoints are not in git; rerun the run)")
+    return engine, stored.get("base_checkpoint"), info
+
+
+def smoothness(root: Path, episodes: int = 50, base: bool = True, progress=print) -> pd.DataFrame:
+    """One row per rolled-out episode: task, policy (a method/variant, or ``base``), seed, success,
+    length, first_diff, jerk."""
+    rows, bases_done = [], set()
+    runs = [d for d in rundir.find_runs(root) if (d / rundir.DONE).exists()]
+    if not runs:
+        raise BenchError(f"no done runs under {root}")
+    for run_dir in runs:
+        info = rundir.read_json(run_dir / rundir.INFO)
+        if info.get("method") == "base":
+            continue
+        engine, checkpoint, info = engine_from_run(run_dir, episodes)
+        try:
+            label = f"{info['method']}/{run_dir.parent.name}"
+            progress(f"smoothness: {info['task']} {label} seed={info['seed']}")
+            for row in recorded_rollouts(engine, "eval", episodes):
+                rows.append({"task": info["task"], "policy": label, "seed": info["seed"], **row})
+            if base and engine.method.uses_base and checkpoint not in bases_done:
+                bases_done.add(checkpoint)
+                for row in recorded_rollouts(engine, "eval_base", episodes):
+                    rows.append({"task": info["task"], "policy": f"base ({Path(checkpoint).parent.parent.name})",
+                                 "seed": info["seed"], **row})
+        finally:
+            engine.close()
+    return pd.DataFrame(rows)
+
+
+def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Per task and policy: runs, episodes, success, and the mean first difference and jerk."""
+    grouped = episodes.groupby(["task", "policy"])
+    return pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
+                         "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean()}).reset_index()

@@ -1,0 +1,42 @@
+"""`bench smoothness`: action differences by hand, and a real stored run rolled out again from
+its checkpoint without writing to it (real Door env, tiny base)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bench.smoothness import action_differences
+
+
+def test_action_differences_by_hand():
+    actions = np.array([[0.0, 1.0], [1.0, 1.0], [3.0, 1.0]])
+    first, jerk = action_differences(actions)
+    assert first == pytest.approx((1 + 0 + 4 + 0) / 4)  # differences (1, 0), (2, 0)
+    assert jerk == pytest.approx((1 + 0) / 2)  # second difference (1, 0)
+    assert np.isnan(action_differences(actions[:1])[0])
+
+
+def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_path):
+    from tests.methods.test_online import TINY, tiny_base
+
+    out = tmp_path / "sweep" / "adroit/Door/policy_decorator/mlp/seed=0"
+    sets = [arg for item in TINY for arg in ("--set", item)]
+    done = subprocess.run([sys.executable, "-m", "bench.cli", "train", "adroit/Door", "--method", "policy_decorator",
+                           "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--steps", "600",
+                           "--out", str(out), *sets], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-1500:]
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4",
+                             "--json"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-1500:]
+    rows = {r["policy"]: r for r in json.loads(result.stdout)}
+    assert len(rows) == 2 and "policy_decorator/mlp" in rows
+    learned, base = rows["policy_decorator/mlp"], next(r for p, r in rows.items() if p.startswith("base"))
+    assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
+    assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # the run is untouched
