@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.rundir import atomic_write, csv_text, read_json, write_json
-from methods.base.frozen import save_checkpoint
+from bench.rundir import atomic_save, atomic_write, csv_text, read_json, write_json
+from methods.base.frozen import checkpoint_payload
 from methods.base.train import BaseTrainConfig, fit, resolve_config
 from methods.config import to_dict
 from tasks.dataset import DemoDataset
@@ -70,8 +70,9 @@ class BaseRunFiles:
         self.run_dir = Path(run_dir)
 
     def save_checkpoint(self, step: int, model, stats, task_id: str, metrics: dict, rollout_mode: str = "eval") -> str:
-        path = save_checkpoint(self.run_dir / "checkpoints" / f"step{step}.pt", model, stats, task_id,
-                               extra={"step": step, **metrics}, rollout_mode=rollout_mode)
+        path = self.run_dir / "checkpoints" / f"step{step}.pt"
+        atomic_save(checkpoint_payload(model, stats, task_id, extra={"step": step, **metrics},
+                                       rollout_mode=rollout_mode), path)
         return path.name
 
     def set_best(self, name: str) -> None:

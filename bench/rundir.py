@@ -21,8 +21,10 @@ the damage instead of reading it as data.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import csv
+import errno
 import fcntl
 import io
 import json
@@ -30,6 +32,7 @@ import math
 import os
 import shutil
 import socket
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +69,27 @@ class WriteFailed(EnvironmentProblem):
     """A file could not be written (full disk, read-only or failing filesystem, permissions)."""
 
 
+# Fault injection for the tests (tests/faults): BENCH_FAULT=enospc:K fails this process's K-th
+# write with ENOSPC, kill:K kills the process (as kill -9 would) just before it, count:0 prints
+# how many writes the process made when it exits.
+_FAULT = os.environ.get("BENCH_FAULT", "")
+_writes = 0
+
+
+def _inject_fault() -> None:
+    global _writes
+    if not _FAULT:
+        return
+    _writes += 1
+    kind, _, k = _FAULT.partition(":")
+    if kind == "count" and _writes == 1:
+        atexit.register(lambda: print(f"bench: writes: {_writes}", file=sys.stderr, flush=True))
+    if kind != "count" and _writes == int(k):
+        if kind == "kill":
+            os._exit(137)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
 def atomic_write(path: Path, data: str | bytes) -> None:
     """Replace ``path`` with ``data`` all at once: a crash leaves the old file or the new one.
     An I/O error leaves the old file too and becomes one ``WriteFailed`` line (exit 1)."""
@@ -73,6 +97,7 @@ def atomic_write(path: Path, data: str | bytes) -> None:
     _writable(path.parent)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
+        _inject_fault()
         with open(tmp, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
@@ -307,6 +332,8 @@ def inspect(run_dir: Path) -> RunState:
         return state
     state.status = state.info.get("status", "pending")
     state.error = state.info.get("error")
+    if state.status == "done":  # run.json got as far as done, DONE itself was never written
+        state.status, state.error = "interrupted", f"finished, but {DONE} was not written"
     if state.status == "running":
         state.status = _running_or_not(run_dir, state.info)
     return state

@@ -218,17 +218,24 @@ class FrozenPolicy:
 
 # ---- checkpoints -------------------------------------------------------------------------------
 
+def checkpoint_payload(model: BaseModel, stats: NormStats, task_id: str, extra: dict | None = None,
+                       rollout_mode: str = "eval") -> dict:
+    """What a base checkpoint holds: weights, config, normalisation stats (plain types);
+    ``rollout_mode`` is the mode the base prefers to act in."""
+    config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
+    return {"format": CHECKPOINT_FORMAT, "arch": model.arch_name, "task": task_id,
+            "obs_dim": model.obs_dim, "act_dim": model.act_dim, "config": config,
+            "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {},
+            "rollout_mode": check_rollout_mode(model, rollout_mode)}
+
+
 def save_checkpoint(path: str | os.PathLike, model: BaseModel, stats: NormStats, task_id: str,
                     extra: dict | None = None, rollout_mode: str = "eval") -> Path:
-    """Write model weights, config and normalisation stats atomically (a torch zip, plain types);
-    ``rollout_mode`` is the mode the base prefers to act in."""
+    """Write ``checkpoint_payload`` atomically (a torch zip); the base store writes it through
+    ``bench.rundir`` instead, for its I/O error handling."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
-    payload = {"format": CHECKPOINT_FORMAT, "arch": model.arch_name, "task": task_id,
-               "obs_dim": model.obs_dim, "act_dim": model.act_dim, "config": config,
-               "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {},
-               "rollout_mode": check_rollout_mode(model, rollout_mode)}
+    payload = checkpoint_payload(model, stats, task_id, extra, rollout_mode)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
