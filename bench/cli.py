@@ -337,12 +337,17 @@ def cmd_plot(args) -> int:
     from pathlib import Path
 
     from bench.plots import make_figures
-    from bench.results import load_results
+    from bench.results import load_results, sweeps
 
-    table = load_results(args.results)
-    out = Path(args.out) if args.out else Path(args.results) / "figures"
-    paths = make_figures(table, out, cache_dir=Path(args.results) / ".cache", metric=args.metric, reps=args.reps,
-                         reference=args.reference)
+    found = sweeps(args.results)
+    paths = []
+    for sweep in found:  # a root of several sweeps: each plotted as itself, into its own figures folder
+        if len(found) > 1:
+            print(f"== {sweep} ==", file=sys.stderr)
+        out = Path(args.out) / sweep.relative_to(args.results) if args.out and len(found) > 1 else \
+            Path(args.out) if args.out else sweep / "figures"
+        paths += make_figures(load_results(sweep), out, cache_dir=sweep / ".cache", metric=args.metric,
+                              reps=args.reps, reference=args.reference)
     if args.json:
         _emit_json({"figures": [str(p) for p in paths]})
     else:
@@ -353,18 +358,25 @@ def cmd_plot(args) -> int:
 
 
 def cmd_table(args) -> int:
-    from bench.results import load_results
+    from bench.results import load_results, sweeps
     from bench.tables import curves, render, render_curves, render_timing, summary, timing
 
     if args.timing:
         print(render_timing(timing(args.results), args.format), end="")
         return 0
-    table = load_results(args.results)
-    if args.curves:
-        print(render_curves(curves(table, metric=args.metric), args.format), end="")
-    else:
-        print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last), args.format,
-                     args.threshold), end="")
+    found = sweeps(args.results)
+    if len(found) > 1 and args.format != "markdown":
+        raise BenchError(f"{args.results} holds {len(found)} sweeps ({', '.join(str(f) for f in found)}): "
+                         f"name one for --format {args.format}, or use --format markdown (a section each)")
+    for sweep in found:  # a root of several sweeps: one section each
+        if len(found) > 1 and args.format == "markdown":
+            print(f"\n## {sweep}\n")
+        table = load_results(sweep)
+        if args.curves:
+            print(render_curves(curves(table, metric=args.metric), args.format), end="")
+        else:
+            print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last), args.format,
+                         args.threshold), end="")
     return 0
 
 

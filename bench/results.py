@@ -137,6 +137,17 @@ def _split_configs(runs: list[tuple[dict, list[dict]]], warn=print) -> list[tupl
     return runs
 
 
+def sweeps(root: str | Path) -> list[Path]:
+    """The sweeps under ``root``: ``root`` itself if it is one (it holds sweep.json), else every
+    outermost directory below it that holds a sweep.json; ``[root]`` when there are none."""
+    root = Path(root)
+    if (root / rundir.SWEEP).exists():
+        return [root]
+    found = sorted(p.parent for p in root.rglob(rundir.SWEEP))
+    outermost = [d for d in found if not any(o != d and o in d.parents for o in found)]
+    return outermost or [root]
+
+
 def _identity_from_path(root: Path, run_dir: Path) -> tuple:
     """(task, method, variant, seed) from the layout ``TASK/METHOD/VARIANT/seed=K``, for runs
     whose run.json is unreadable."""

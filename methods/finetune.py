@@ -113,10 +113,7 @@ def add_adapters(model: nn.Module, rank: int, alpha: float) -> list[str]:
     model.requires_grad_(False)
     targets = peft_targets(model)
     if targets:
-        from peft import (  # imported here: it loads transformers (~5 s)
-            LoraConfig,
-            inject_adapter_in_model,
-        )
+        from peft import LoraConfig, inject_adapter_in_model  # here: peft loads transformers (~5 s)
 
         inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets), model)
     if model.arch_name == "bet":

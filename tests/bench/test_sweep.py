@@ -453,3 +453,26 @@ def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_
     assert pd_row.update_per_1k == pytest.approx(4.0) and pd_row.cpu == "Test CPU"
     text = render_timing(frame, "markdown")
     assert "6.0 ± 1.0" in text and "sac_finetune: 2.50x" in text
+
+
+def test_a_root_of_several_sweeps_is_tabled_and_plotted_one_sweep_at_a_time(tmp_path):
+    from bench import rundir
+
+    steps = np.array([0, 100, 200])
+    for sweep, final in (("quick", 0.9), ("study", 0.5)):
+        for seed in range(2):
+            write_run(tmp_path / sweep / "adroit/Door/policy_decorator/bet" / f"seed={seed}", "adroit/Door",
+                      "policy_decorator", seed, np.array([0.4, 0.6, final]), steps)
+        rundir.write_sweep(tmp_path / sweep, ["run"], [], [])
+    table = subprocess.run([sys.executable, "-m", "bench.cli", "table", str(tmp_path)], capture_output=True, text=True)
+    assert table.returncode == 0, table.stderr
+    sections = table.stdout.split("## ")[1:]
+    assert [s.splitlines()[0] for s in sections] == [str(tmp_path / "quick"), str(tmp_path / "study")]
+    assert "0.40 -> 0.90" in sections[0] and "0.40 -> 0.50" in sections[1]
+    bad = subprocess.run([sys.executable, "-m", "bench.cli", "table", str(tmp_path), "--format", "json"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "holds 2 sweeps" in bad.stderr
+    plot = subprocess.run([sys.executable, "-m", "bench.cli", "plot", str(tmp_path), "--reps", "50"],
+                          capture_output=True, text=True)
+    assert plot.returncode == 0, plot.stderr[-1500:]
+    assert (tmp_path / "quick" / "figures" / "curves.png").exists() and (tmp_path / "study" / "figures" / "curves.png").exists()
