@@ -371,7 +371,7 @@ def cmd_table(args) -> int:
     for sweep in found:  # a root of several sweeps: one section each
         if len(found) > 1 and args.format == "markdown":
             print(f"\n## {sweep}\n")
-        table = load_results(sweep)
+        table = load_results(sweep, include_unfinished=not args.done)
         if args.curves:
             print(render_curves(curves(table, metric=args.metric), args.format), end="")
         else:
@@ -547,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
     p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
+    p.add_argument("--done", action="store_true", help="finished runs only (runs still going are left out)")
     p.add_argument("--timing", action="store_true",
                    help="wall-clock seconds per 1k env steps per method, from the done runs' records, instead")
     p.add_argument("--last", type=int, default=1,
