@@ -120,8 +120,9 @@ class LocalPool:
                 for proc in [p for p in running if p.poll() is not None]:
                     spec, began = running.pop(proc)
                     status, error = _status(spec, out)
-                    if proc.returncode == 2 and rundir.is_held(spec.run_dir(out)):  # another sweep won the race
-                        status, error = "skipped", "running in another process"
+                    if proc.returncode == 2 and (rundir.is_held(spec.run_dir(out)) or status == "done"):
+                        # another sweep won the race for the run's lock (and may have finished it since)
+                        status, error = "skipped", "run by another process"
                     elif proc.returncode != 0 and status in ("done", "running", "pending", "killed"):
                         status, error = "failed", _last_line(spec.run_dir(out) / rundir.LOG) or error
                     outcomes.append(Outcome(spec, status, error, time.perf_counter() - began))
