@@ -93,8 +93,10 @@ def test_ppo_finetune_starts_at_the_base_and_the_backbones_are_checked_before_wo
     with pytest.raises(BenchError, match="unknown backbone"):
         resolve("adroit/Door", "policy_decorator", "mlp", overrides=["backbone=td3"])
     specs, skipped = expand("all", "adroit/Door", 1, base="mlp", overrides=["backbone=ppo"])
-    assert sorted({s.method for s in specs}) == ["base", "policy_decorator", "ppo_finetune", "residual_rl"]
-    assert "jsrl" in {name.split()[1] for name, _ in skipped}
+    ran = {s.method for s in specs}  # (plugins other tests registered may run on PPO too)
+    assert {"base", "policy_decorator", "ppo_finetune", "residual_rl"} <= ran
+    sac_only = {"jsrl", "sac", "sac_finetune", "rlpd", "calql", "rot", "fish"}
+    assert not ran & sac_only and sac_only <= {name.split()[1] for name, _ in skipped}
     specs, _ = expand("policy_decorator,residual_rl,ppo_finetune", "adroit/Door", 2, base="mlp",
                       overrides=["backbone=ppo"])
     assert len(specs) == 6
