@@ -93,7 +93,8 @@ class LocalPool:
         todo = [s for s in specs if _status(s, out)[0] != "done"]
         outcomes = [Outcome(s, "done", None, 0.0) for s in specs if s not in todo]
         running: dict[subprocess.Popen, tuple[RunSpec, float]] = {}
-        env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads))
+        env = dict(os.environ, OMP_NUM_THREADS=str(self.threads), MKL_NUM_THREADS=str(self.threads),
+                   OPENBLAS_NUM_THREADS=str(self.threads))
         start = time.perf_counter()
         total = len(specs)
         self._report(outcomes, running, total, start, final=False)

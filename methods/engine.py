@@ -81,7 +81,7 @@ class EngineConfig:
         log_every: env steps between training-log rows.
         save_buffer: include the replay buffer in checkpoints (needed for an exact resume).
         reward_shift: added to each decision's summed reward (-1: sparse success -> {-1, 0}).
-        threads: torch CPU threads (None: torch's default).
+        threads: CPU threads of torch and of numpy's BLAS (None: their defaults).
         tensorboard: also write the logged metrics as TensorBoard events (the CSVs stay the record).
     """
 
@@ -154,8 +154,14 @@ class Engine:
             raise ValueError("EngineConfig.total_steps must be resolved before the engine is built")
         self.cfg, self.sac, self.method, self.env, self.eval_env = cfg, sac, method, train_env, eval_env
         self.store, self.seed, self.progress, self.label, self.tb = store, seed, progress, label, tensorboard
+        self._blas_limits = None
         if cfg.threads:  # before any network exists: MKL's QR in the orthogonal init depends on it
             torch.set_num_threads(cfg.threads)
+            # numpy's BLAS too (the transport rewards' Sinkhorn): its spinning threads on busy cores
+            # made a 200 x 200 Sinkhorn take 0.9 s instead of 0.02 s
+            from threadpoolctl import threadpool_limits
+
+            self._blas_limits = threadpool_limits(limits=cfg.threads, user_api="blas")
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.ppo = ppo
         if not method.learns:
