@@ -129,7 +129,6 @@ def test_a_resumed_fine_tuning_run_ends_where_an_uninterrupted_one_does(tmp_path
                                         arch="bet", **BET, **TANH_BASE)  # the same seeded tiny base each time
     whole = extended_weights(make("whole"), 1200, 1200)
     assert torch.equal(extended_weights(make("part"), 800, 1200), whole)
-    assert EVAL  # (imported for the evaluation modes above)
 
 
 def test_a_chunked_base_is_refused_before_any_work_and_skipped_by_all_with_the_reason():
