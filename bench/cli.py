@@ -361,6 +361,8 @@ def cmd_table(args) -> int:
     from bench.results import load_results, sweeps
     from bench.tables import curves, render, render_curves, render_timing, summary, timing
 
+    if not 0 < args.threshold <= 1:
+        raise BenchError(f"--threshold is a success rate in (0, 1], got {args.threshold}")
     if args.timing:
         print(render_timing(timing(args.results), args.format), end="")
         return 0

@@ -256,8 +256,13 @@ def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[Bas
         config = config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
     except BenchError:
         raise
-    except Exception as error:
-        raise BenchError(f"cannot read base-policy checkpoint {path}: {type(error).__name__}: {error}") from None
+    except Exception as error:  # torch's own message is long and asks the user to file an issue
+        first = str(error).strip().splitlines()[0][:160] if str(error).strip() else ""
+        if "weights only" in first.lower() or type(error).__name__ in ("UnpicklingError", "RuntimeError", "EOFError"):
+            first = "not a checkpoint bench wrote (or a truncated one)"
+        elif isinstance(error, KeyError):
+            first = f"not a checkpoint bench wrote (it has no {first})"
+        raise BenchError(f"cannot read base-policy checkpoint {path}: {type(error).__name__}: {first}") from None
     if task_id is not None and payload["task"] != task_id:
         raise BenchError(f"checkpoint {path.name} was trained on {payload['task']}, not {task_id}")
     model = arch_cls(payload["obs_dim"], payload["act_dim"], config)

@@ -79,3 +79,23 @@ def test_generated_demos_json(stackcube_demos, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["cached"] and summary["episodes"] == 3 and summary["success_rate"] == 1.0
     assert summary["path"] == str(stackcube_demos.path)
+
+
+@pytest.mark.parametrize("content", [b"garbage", None])
+def test_a_file_that_is_not_a_checkpoint_is_one_line_of_ours(tmp_path, capsys, content):
+    import torch
+
+    path = tmp_path / "corrupt.pt"
+    if content is None:
+        torch.save({"x": 1}, path)  # a torch file, not a bench checkpoint
+    else:
+        path.write_bytes(content)
+    assert main(["probe-base", "adroit/Door", "--ckpt", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("bench: error: cannot read base-policy checkpoint")
+    assert "not a checkpoint bench wrote" in err[0] and "file an issue" not in err[0]
+
+
+def test_a_threshold_outside_0_1_is_refused(tmp_path, capsys):
+    assert main(["table", str(tmp_path), "--threshold", "7"]) == 2
+    assert "--threshold is a success rate in (0, 1], got 7.0" in capsys.readouterr().err
