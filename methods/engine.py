@@ -169,9 +169,11 @@ class Engine:
         elif ppo is not None:
             self.agent = PPOAgent(ppo, sac.gamma, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                                   actor=method.make_actor(sac))
-        else:
-            self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
-                                  method.critic_action_dim, actor=method.make_actor(sac))
+        else:  # a method's own off-policy update (DIPO's), else SAC's
+            self.agent = method.make_agent(sac)
+            if self.agent is None:
+                self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
+                                      method.critic_action_dim, actor=method.make_actor(sac))
         method.agent = self.agent
         self.buffer = None
         if method.learns:

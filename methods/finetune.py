@@ -21,7 +21,10 @@ BeT (all attention layers and the final regression head); other bases have no at
   ``nn.Linear`` for bin logits and offsets, which peft adapts only as a whole (the bin choice
   must stay the base's, as in the paper);
 - MLP and CNN: every ``nn.Linear`` and ``nn.Conv1d`` through peft (the last is the regression head);
-- RNN: its regression head through peft (peft has no LSTM adapter), the LSTM frozen.
+- RNN: its regression head through peft (peft has no LSTM adapter), the LSTM frozen;
+- Diffusion Policy (DIPO, the paper's "LoRA to all layers"): every ``nn.Linear`` and
+  ``nn.Conv1d`` of the U-Net through peft, and its ``nn.ConvTranspose1d`` upsamplers by
+  ``ConvTransposeLoRA`` (peft has no adapter for them); GroupNorm stays frozen.
 ``lora_rank=0`` fine-tunes every weight instead.
 """
 
@@ -96,6 +99,26 @@ class AttentionLoRA(nn.Module):
         return (out.transpose(0, 1) if a.batch_first else out), weights
 
 
+class ConvTransposeLoRA(nn.Module):
+    """LoRA on a frozen ``nn.ConvTranspose1d`` (peft has no transposed-conv adapter): the conv
+    runs on W + (alpha / r) (B A) reshaped to W's (in, out, kernel) shape, out of place, B = 0 at
+    init. Diffusion Policy's U-Net upsamples with it."""
+
+    def __init__(self, conv: nn.ConvTranspose1d, rank: int, alpha: float):
+        super().__init__()
+        self.base = conv.requires_grad_(False)
+        cin, cout, kernel = conv.weight.shape
+        self.lora_A = nn.Parameter(torch.empty(rank, cout * kernel))
+        self.lora_B = nn.Parameter(torch.zeros(cin, rank))
+        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))  # peft's default init
+        self.scale = alpha / rank
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c = self.base
+        weight = c.weight + self.scale * (self.lora_B @ self.lora_A).view_as(c.weight)
+        return F.conv_transpose1d(x, weight, c.bias, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
+
+
 def peft_targets(model: nn.Module) -> list[str]:
     """Names of the modules peft adapts in ``model`` (see the module docstring)."""
     arch = model.arch_name
@@ -103,9 +126,9 @@ def peft_targets(model: nn.Module) -> list[str]:
         return []
     if arch == "rnn":
         return ["head"]
-    if arch in ("mlp", "cnn"):
+    if arch in ("mlp", "cnn", "diffusion"):
         return [n for n, m in model.named_modules() if isinstance(m, (nn.Linear, nn.Conv1d))]
-    raise BenchError(f"no fine-tunable regression head on a {arch} base (mlp, rnn, cnn, bet have one)")
+    raise BenchError(f"no LoRA targets on a {arch} base (mlp, rnn, cnn, bet, diffusion have them)")
 
 
 def add_adapters(model: nn.Module, rank: int, alpha: float) -> list[str]:
@@ -123,6 +146,11 @@ def add_adapters(model: nn.Module, rank: int, alpha: float) -> list[str]:
                 targets.append(f"{name}.self_attn")
         model.head = OffsetLoRA(model.head, model.config.clusters, rank, alpha)
         targets.append("head (offset outputs)")
+    for name, parent in list(model.named_modules()):
+        for child_name, child in list(parent.named_children()):
+            if isinstance(child, nn.ConvTranspose1d):
+                setattr(parent, child_name, ConvTransposeLoRA(child, rank, alpha))
+                targets.append(f"{name}.{child_name}")
     return targets
 
 

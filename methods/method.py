@@ -48,7 +48,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 Sizes the engine builds networks and buffer from: ``actor_in_dim``, ``actor_out_dim``,
 ``critic_action_dim`` and ``extra_fields()`` (``{name: width}`` of the extras ``act`` and
 ``after_decision`` return); ``make_actor(sac_cfg)`` may supply the actor itself (fine-tuning the
-base: ``sac_finetune``).
+base: ``sac_finetune``), ``make_agent(sac_cfg)`` the whole off-policy update (``dipo``).
 
 Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
 evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
@@ -180,6 +180,12 @@ class Method:
         """Why this method cannot run on a base of architecture ``arch`` (None: it can). Checked
         before any base is trained or demo generated; ``bench run --methods all`` skips such
         methods with this reason."""
+        return None
+
+    def make_agent(self, sac_cfg):
+        """The agent that replaces SAC's on the off-policy loop (DIPO's), or None for SAC. It has
+        ``SACAgent``'s interface: ``update(batch, method, generator, actor) -> losses``,
+        ``optimizers()``, ``actor`` and the ``nn.Module`` state."""
         return None
 
     def make_actor(self, sac_cfg):
@@ -377,7 +383,7 @@ _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
              "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
              "methods.plugins.rot", "methods.plugins.fish", "methods.plugins.sac_finetune",
-             "methods.plugins.ppo_finetune")
+             "methods.plugins.ppo_finetune", "methods.plugins.dipo")
 _discovered = False
 
 

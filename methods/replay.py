@@ -28,7 +28,7 @@ class ReplayBuffer:
         missing = set(self.fields) - set(rows)
         if missing:
             raise KeyError(f"replay rows lack fields {sorted(missing)}")
-        n = len(rows["reward"])
+        n = len(rows[next(iter(self.fields))])
         idx = (torch.arange(n) + self.pos) % self.capacity
         for name in self.fields:
             self.data[name][idx.to(self.device)] = rows[name].to(self.device, torch.float32).reshape(

@@ -131,10 +131,12 @@ class FrozenPolicy:
         self._queue_pos += active.long()
         return self.norm.unaction(action)
 
-    def push(self, obs: torch.Tensor) -> None:
-        """Advance every env's window by ``obs`` without acting (actors that read the window)."""
-        self._history = self._pushed(self._check(obs))
-        self._fresh[:] = False
+    def push(self, obs: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        """Advance the windows of the envs in ``active`` (default all) by ``obs`` without acting
+        (actors that read the window)."""
+        active = torch.ones(self.num_envs, dtype=torch.bool) if active is None else active.bool()
+        self._history[active] = self._pushed(self._check(obs))[active]
+        self._fresh &= ~active
 
     def _predict(self, history: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         start = time.perf_counter()

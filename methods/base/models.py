@@ -457,22 +457,34 @@ class DiffusionPolicy(BaseModel):
     def act_horizon(self):
         return self.config.act_horizon
 
-    def loss(self, obs, actions):
-        noise = torch.randn_like(actions)
-        steps = torch.randint(0, self.config.train_steps, (len(actions),), device=actions.device)
+    def loss(self, obs, actions, generator=None):
+        """The DDPM denoising loss on (B, pred_horizon, A) sequences; noise and diffusion steps
+        from ``generator`` (None: torch's global RNG, as base training draws them)."""
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+        steps = torch.randint(0, self.config.train_steps, (len(actions),), generator=generator).to(actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
         return F.mse_loss(self.unet(noisy, steps, obs.flatten(1)), noise)
 
     @torch.no_grad()
-    def predict(self, obs, generator=None):
+    def sample(self, obs, generator=None):
+        """(B, pred_horizon, A): a whole predicted sequence by DDIM (the one sampler: acting,
+        and DIPO's targets), from noise drawn with ``generator``."""
         c = self.config
         x = torch.randn((len(obs), c.pred_horizon, self.act_dim), generator=generator, device=obs.device)
         cond = obs.flatten(1)
         for t in self.sample_scheduler.timesteps:
             eps = self.unet(x, t.expand(len(x)).to(obs.device), cond)
             x = self.sample_scheduler.step(eps, t, x).prev_sample
-        start = c.obs_horizon - 1
-        return x[:, start:start + c.act_horizon]
+        return x
+
+    @property
+    def executed(self) -> slice:
+        """The executed chunk's positions in a predicted sequence (it starts at the window's first frame)."""
+        start = self.config.obs_horizon - 1
+        return slice(start, start + self.config.act_horizon)
+
+    def predict(self, obs, generator=None):
+        return self.sample(obs, generator)[:, self.executed]
 
 
 class SinusoidalEmbedding(nn.Module):
