@@ -53,12 +53,18 @@ def snapshot_code(out: Path) -> Path:
     target = out / ".submitit" / "code" / digest[:12]
     if target.exists():
         return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=target.parent))
-    for path in files:
-        (staging / path.relative_to(root)).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(path, staging / path.relative_to(root))
-    (staging / SNAPSHOT_FILE).write_text(json.dumps(git_state(root)))
+    staging = None
+    try:  # built aside and renamed into place: a failed copy leaves no half snapshot
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=target.parent))
+        for path in files:
+            (staging / path.relative_to(root)).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, staging / path.relative_to(root))
+        (staging / SNAPSHOT_FILE).write_text(json.dumps(git_state(root)))
+    except OSError as error:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        raise rundir.write_failed(target, error) from None
     try:
         staging.rename(target)
     except OSError:  # another submission made the same snapshot first

@@ -108,12 +108,17 @@ def atomic_write(path: Path, data: str | bytes) -> None:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
-        try:
-            free = f"{shutil.disk_usage(path.parent).free / 1024:,.0f} KB free there"
-        except OSError:
-            free = "free space unknown"
-        raise WriteFailed(f"cannot write {path}: {error.strerror or error} ({free}); nothing already written "
-                          "was changed, and the run resumes from its last checkpoint once this is fixed") from None
+        raise write_failed(path, error) from None
+
+
+def write_failed(path: Path, error: OSError) -> WriteFailed:
+    """The one line for an I/O error writing ``path``: what failed and the free space there."""
+    try:
+        free = f"{shutil.disk_usage(Path(path).parent).free / 1024:,.0f} KB free there"
+    except OSError:
+        free = "free space unknown"
+    return WriteFailed(f"cannot write {path}: {error.strerror or error} ({free}); nothing already written "
+                       "was changed, and the run resumes from its last checkpoint once this is fixed")
 
 
 def atomic_save(obj, path: Path) -> None:

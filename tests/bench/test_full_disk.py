@@ -59,3 +59,18 @@ def test_a_run_on_a_full_disk_says_so_in_one_line_and_resumes_once_space_is_free
     again = subprocess.run([*command[:command.index("--out") + 1], str(roomy), *sets], capture_output=True, text=True)
     assert again.returncode == 0, again.stderr[-1500:]
     assert (roomy / "DONE").exists()
+
+
+def test_a_code_snapshot_that_cannot_be_written_is_one_line_and_leaves_no_half_copy(tmp_path, monkeypatch):
+    from bench import executors
+
+    def full(src, dst, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(shutil, "copy2", full)
+    with pytest.raises(rundir.WriteFailed, match=r"cannot write .*\.submitit/code/\w+: No space left on device"):
+        executors.snapshot_code(tmp_path)
+    assert list((tmp_path / ".submitit" / "code").iterdir()) == []  # the staging copy is gone
+    monkeypatch.undo()
+    snapshot = executors.snapshot_code(tmp_path)  # once space is back it is made whole
+    assert (snapshot / "bench" / "executors.py").is_file()
