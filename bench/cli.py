@@ -359,7 +359,7 @@ def cmd_plot(args) -> int:
 
 def cmd_table(args) -> int:
     from bench.results import load_results, sweeps
-    from bench.tables import curves, render, render_curves, render_timing, summary, timing
+    from bench.tables import curves, intervals, render, render_curves, render_intervals, render_timing, summary, timing
 
     if not 0 < args.threshold <= 1:
         raise BenchError(f"--threshold is a success rate in (0, 1], got {args.threshold}")
@@ -376,6 +376,9 @@ def cmd_table(args) -> int:
         table = load_results(sweep, include_unfinished=not args.done)
         if args.curves:
             print(render_curves(curves(table, metric=args.metric), args.format), end="")
+        elif args.intervals:
+            print(render_intervals(intervals(table, metric=args.metric, reference=args.reference,
+                                             threshold=args.threshold, cache_dir=sweep / ".cache"), args.format), end="")
         else:
             print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last), args.format,
                          args.threshold), end="")
@@ -554,6 +557,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock seconds per 1k env steps per method, from the done runs' records, instead")
     p.add_argument("--last", type=int, default=1,
                    help="a run's final value is the mean of its last K evaluations (default 1: the final one)")
+    p.add_argument("--intervals", action="store_true",
+                   help="per method, ranked: IQM and mean final success with 95%% stratified-bootstrap CIs, "
+                        "P(--reference improves on it), env steps to its step-0 success and to --threshold")
+    p.add_argument("--reference", default="policy_decorator",
+                   help="the method whose probability of improving on each other is shown (default policy_decorator)")
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("smoothness", help="action smoothness (first difference, jerk) of stored policies")

@@ -159,3 +159,79 @@ def render_timing(frame: pd.DataFrame, fmt: str) -> str:
         if ratios:
             text += "\nwall-clock per env step relative to policy_decorator: " + ", ".join(ratios) + "\n"
     return text
+
+
+def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str = "policy_decorator",
+              threshold: float = 0.8, reps: int = 2_000, cache_dir: Path | None = None, warn=print) -> pd.DataFrame:
+    """One row per algorithm (``method`` or ``method/variant``, as the aggregate figures name
+    them): IQM and mean of the final success with 95% stratified-bootstrap CIs (rliable's
+    estimators, ``bench.aggregate``), the probability that ``reference`` improves on it, and
+    sample efficiency: the median env steps at which a run first reaches its own step-0
+    success (the base's, for methods on a base) after step 0 (0 for the base itself), and
+    ``threshold`` (step 0 included, as ``summary``)."""
+    from bench import aggregate
+
+    curves = align(table, metric, warn=warn)
+    final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
+    full, _, steps = aggregate.score_arrays(curves, final_only=False)
+    est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
+    ref = next((n for n in final if n.split("/")[0] == reference), None)
+    poi = aggregate.probability_of_improvement(final, ref, reps=reps, cache_dir=cache_dir) if ref else {}
+    grid = np.asarray(steps, dtype=float)
+
+    def first(values: np.ndarray, level: np.ndarray) -> list[float]:
+        later = values[:, 1:] >= level[:, None]
+        return [grid[1:][row.argmax()] if row.any() else np.nan for row in later]
+
+    rows = []
+    for name, scores in final.items():
+        runs = full[name].reshape(-1, len(steps))  # (runs x tasks, steps)
+        learns = name.split("/")[0] != "base"  # the base alone is at its own success from the start
+        to_base = first(runs, runs[:, 0]) if learns else [0.0] * len(runs)
+        to_threshold = [grid[row.argmax()] if row.any() else np.nan for row in runs >= threshold]  # as ``summary``
+        point, ci = est["point"][name], est["ci"][name]
+        key = f"{ref},{name}"
+        rows.append({"algorithm": name, "tasks": len(tasks), "runs": scores.shape[0],
+                     "iqm": point[0], "iqm_low": ci[0][0], "iqm_high": ci[1][0],
+                     "mean": point[1], "mean_low": ci[0][1], "mean_high": ci[1][1],
+                     "p_improvement": poi["point"][key] if key in poi.get("point", {}) else None,
+                     "p_low": float(poi["ci"][key][0][0]) if key in poi.get("ci", {}) else None,
+                     "p_high": float(poi["ci"][key][1][0]) if key in poi.get("ci", {}) else None,
+                     "steps_to_base": _median(to_base), "reached_base": int(np.sum(~np.isnan(to_base))),
+                     f"steps_to_{threshold:g}": _median(to_threshold),
+                     "reached_threshold": int(np.sum(~np.isnan(to_threshold)))})
+    frame = pd.DataFrame(rows).sort_values("iqm", ascending=False, kind="stable").reset_index(drop=True)
+    frame.attrs.update(reference=ref, threshold=threshold)
+    return frame
+
+
+def _median(values: list[float]) -> float | None:
+    return None if np.isnan(values).all() else float(np.nanmedian(values))
+
+
+def render_intervals(frame: pd.DataFrame, fmt: str) -> str:
+    if fmt == "json":
+        return json.dumps(frame.to_dict(orient="records"), indent=2)
+    if fmt == "csv":
+        return frame.to_csv(index=False)
+    ref, threshold = frame.attrs.get("reference"), frame.attrs.get("threshold", 0.8)
+    n = frame.runs * frame.tasks
+
+    def steps(values, reached):
+        return [f"{v:,.0f} ({r}/{k})" if v is not None and v == v else f"never (0/{k})"
+                for v, r, k in zip(values, reached, n)]
+
+    pretty = pd.DataFrame({
+        "rank": range(1, len(frame) + 1), "algorithm": frame.algorithm, "runs": n,
+        "IQM [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in zip(frame.iqm, frame.iqm_low, frame.iqm_high)],
+        "mean [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+                          for m, lo, hi in zip(frame["mean"], frame.mean_low, frame.mean_high)],
+        f"P({ref} > it) [95% CI]" if ref else "P(improvement)": [
+            "" if p is None or p != p else f"{p:.2f} [{lo:.2f}, {hi:.2f}]"
+            for p, lo, hi in zip(frame.p_improvement, frame.p_low, frame.p_high)],
+        "steps to its step-0 success": steps(frame.steps_to_base, frame.reached_base),
+        f"steps to {threshold:g}": steps(frame[f"steps_to_{threshold:g}"], frame.reached_threshold),
+    })
+    if fmt == "latex":
+        return pretty.to_latex(index=False, escape=True)
+    return _markdown(pretty)

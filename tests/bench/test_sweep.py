@@ -476,3 +476,29 @@ def test_a_root_of_several_sweeps_is_tabled_and_plotted_one_sweep_at_a_time(tmp_
                           capture_output=True, text=True)
     assert plot.returncode == 0, plot.stderr[-1500:]
     assert (tmp_path / "quick" / "figures" / "curves.png").exists() and (tmp_path / "study" / "figures" / "curves.png").exists()
+
+
+def test_the_intervals_table_ranks_iqm_with_cis_improvement_and_sample_efficiency(tmp_path):
+    import scipy.stats
+
+    from bench.tables import intervals, render_intervals
+
+    curves = _synthetic(tmp_path)
+    frame = intervals(load_results(tmp_path), reps=200, cache_dir=tmp_path / ".cache")
+    assert list(frame.algorithm) == ["residual_rl", "policy_decorator"]  # ranked by IQM
+    rows = frame.set_index("algorithm")
+    for method in ("residual_rl", "policy_decorator"):
+        finals = [c[-1] for (task, m, seed), c in curves.items() if m == method]  # 2 tasks x 3 seeds
+        row = rows.loc[method]
+        assert row.runs == 3 and row.tasks == 2
+        assert row.iqm == pytest.approx(scipy.stats.trim_mean(finals, 0.25))
+        assert row["mean"] == pytest.approx(np.mean(finals))
+        assert row.iqm_low <= row.iqm <= row.iqm_high and row.mean_low <= row["mean"] <= row.mean_high
+        assert row.steps_to_base == 100 and row.reached_base == 6  # both pass their 0.4 start at the first step
+    assert rows.loc["residual_rl", "p_improvement"] == 0.0  # every residual_rl final beats every PD final
+    assert np.isnan(rows.loc["policy_decorator", "p_improvement"])  # the reference itself
+    assert rows.loc["residual_rl", "steps_to_0.8"] == 300 and rows.loc["residual_rl", "reached_threshold"] == 6
+    assert np.isnan(rows.loc["policy_decorator", "steps_to_0.8"]) and rows.loc["policy_decorator", "reached_threshold"] == 0
+    md = render_intervals(frame, "markdown")
+    assert "P(policy_decorator > it) [95% CI]" in md and "0.00 [0.00, 0.00]" in md and "never (0/6)" in md
+    assert md.splitlines()[2].startswith("| 1 | residual_rl | 6 |")
