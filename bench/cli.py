@@ -346,7 +346,8 @@ def cmd_plot(args) -> int:
             print(f"== {sweep} ==", file=sys.stderr)
         out = Path(args.out) / sweep.relative_to(args.results) if args.out and len(found) > 1 else \
             Path(args.out) if args.out else sweep / "figures"
-        paths += make_figures(load_results(sweep), out, cache_dir=sweep / ".cache", metric=args.metric,
+        paths += make_figures(load_results(sweep, include_unfinished=not args.done), out, cache_dir=sweep / ".cache",
+                              metric=args.metric,
                               reps=args.reps, reference=args.reference)
     if args.json:
         _emit_json({"figures": [str(p) for p in paths]})
@@ -541,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    p.add_argument("--done", action="store_true", help="finished runs only (runs still going are left out)")
     p.add_argument("--reference", default="policy_decorator",
                    help="the method whose probability of improving on the others is drawn (default policy_decorator)")
     p.add_argument("--json", action="store_true")

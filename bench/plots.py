@@ -55,12 +55,13 @@ def _algorithms(curves: pd.DataFrame) -> list[tuple[str, str, str]]:
     pairs = sorted(set(zip(curves.index.get_level_values("method"), curves.index.get_level_values("variant"))),
                    key=lambda p: (p[0] != REFERENCE, p))
     counts = pd.Series([m for m, _ in pairs]).value_counts()
-    return [(m, v, _label(m, v, counts[m] > 1)) for m, v in pairs]
+    usual = pd.Series([v for _, v in pairs]).mode()[0]  # a method on another variant says which
+    return [(m, v, _label(m, v, counts[m] > 1 or v != usual)) for m, v in pairs]
 
 
 def _colors(labels: list[str]) -> dict[str, tuple]:
-    cmap = plt.get_cmap("tab10")
-    return {label: cmap(i % 10) for i, label in enumerate(labels)}
+    cmap = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20")  # no colour twice
+    return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
 
 
 def _cell(curves: pd.DataFrame, task: str, method: str, variant: str) -> pd.DataFrame | None:
@@ -85,7 +86,8 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     colors = colors or _colors([a[2] for a in algos])
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
+    legend_width = 2.8 if cols == 1 else 0.0  # one panel keeps its legend at its side
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + legend_width, 3.3 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         task_rows = curves.xs(task, level="task")
         for method, variant, label in algos:
@@ -96,8 +98,9 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
             mean, std = cell.mean().to_numpy(), cell.std(ddof=0).to_numpy()
             ax.plot(steps, mean, color=colors[label], label=label, lw=1.8)
             ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.18, lw=0)
-        base = task_rows.iloc[:, 0].mean()
-        ax.axhline(base, ls="--", color="0.35", lw=1.2, label="base policy (step 0)")
+        if not any(method == "base" for method, _, _ in algos):  # else the base's own curve says it
+            base = task_rows.iloc[:, 0].mean()
+            ax.axhline(base, ls="--", color="0.35", lw=1.2, label="base policy (step 0)")
         ax.set_title(task, fontsize=11)
         ax.set_ylim(-0.03, 1.03)
         ax.set_xlabel("env steps")
@@ -107,9 +110,12 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    ncol = min(len(labels), 2 * cols + 1, 5)  # a legend no wider than the panels
-    fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False,
-               bbox_to_anchor=(0.5, -0.02 - 0.06 * math.ceil(len(labels) / ncol) / rows))
+    if cols == 1:  # one panel: the legend beside it (below, its columns would outgrow the panel)
+        axes.flat[0].legend(handles, labels, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
+    else:
+        ncol = min(len(labels), 2 * cols + 1, 5)  # a legend no wider than the panels
+        fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False,
+                   bbox_to_anchor=(0.5, -0.02 - 0.06 * math.ceil(len(labels) / ncol) / rows))
     if title:
         fig.suptitle(title, fontsize=12)
     fig.tight_layout()
@@ -268,8 +274,11 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
     full, _, steps = aggregate.score_arrays(curves, final_only=False)
     names = sorted(final, key=lambda n: (n.split("/")[0] != reference_method, n))
-    palette = _colors([label for _, _, label in _algorithms(curves)])
-    colors = {n: palette.get(n, palette.get(n.replace("/", " (") + ")", "0.5")) for n in names}
+    algos = _algorithms(curves)
+    palette = _colors([label for _, _, label in algos])
+    per_method = pd.Series([m for m, _, _ in algos]).value_counts()  # score_arrays' names -> the curves' colours
+    label_of = {(m if per_method[m] == 1 else f"{m}/{v}"): label for m, v, label in algos}
+    colors = {n: palette.get(label_of.get(n), "0.5") for n in names}
     paths = _save(_intervals_figure(final, names, colors, f"{len(tasks)} tasks", reps, cache_dir), out, "aggregate")
     suites = sorted({t.split("/")[0] for t in tasks})
     for suite in suites if len(suites) > 1 else []:  # per benchmark suite too, as the paper reports

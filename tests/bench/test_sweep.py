@@ -502,3 +502,20 @@ def test_the_intervals_table_ranks_iqm_with_cis_improvement_and_sample_efficienc
     md = render_intervals(frame, "markdown")
     assert "P(policy_decorator > it) [95% CI]" in md and "0.00 [0.00, 0.00]" in md and "never (0/6)" in md
     assert md.splitlines()[2].startswith("| 1 | residual_rl | 6 |")
+
+
+def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_repeats_no_colour(tmp_path):
+    from bench.plots import _colors, build_curves
+
+    steps = np.array([0, 100, 200])
+    for method, variant in [("policy_decorator", "mlp"), ("base", "mlp"), ("fish", "mlp"), ("rlpd", "mlp-modified")]:
+        for seed in range(2):
+            write_run(tmp_path / "adroit/Pen" / method / variant / f"seed={seed}", "adroit/Pen", method, seed,
+                      np.array([0.6, 0.5, 0.7]), steps)
+    fig = build_curves(align(load_results(tmp_path), warn=lambda *a, **k: None))
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    # the fine-tuning baseline ran on another base: its label says so; the base's own curve is the reference
+    assert labels == ["policy_decorator", "base", "fish", "rlpd (mlp-modified)"]
+    assert fig.axes[0].get_legend() is not None  # one panel: the legend sits beside it
+    colours = _colors([f"m{i}" for i in range(12)])  # more methods than tab10 has colours
+    assert len(set(colours.values())) == 12
