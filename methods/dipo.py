@@ -12,7 +12,9 @@ diffusion memory (``ActionMemory``):
 - **actor**: the ordinary denoising loss on the memory's sequences with the improved executed
   slice and the predicted-but-unexecuted positions as sampled (the paper's modification for
   receding-horizon control);
-- **targets**: Polyak averages of the critic and of the actor (DIPO's EMA target actor).
+- **targets**: Polyak averages of the critic and of the actor (DIPO's EMA target actor), the
+  target actor sampled through a merged copy (``MergedCopy``: its adapters folded into plain
+  weights before each update's sampling, the same function at float rounding, ~30% cheaper).
 
 One sampler everywhere: acting, evaluation and the critic's a' all use the model's DDIM sampler,
 the one the base acts with. The critic sees actions in the model's normalised units.
@@ -26,6 +28,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from methods.finetune import MergedCopy
 from methods.replay import ReplayBuffer
 from methods.sac import EnsembleMLP
 
@@ -88,6 +91,7 @@ class DIPOAgent(nn.Module):
 
     Args:
         actor: the diffusion model with its adapters (only they have gradients).
+        plain: a copy of the model without adapters, for the target's merged sampling.
         sac: the run's shared SAC settings: critic widths and LayerNorm, learning rates, tau,
             gamma (per decision), batch size.
         obs_dim / action_dim: the critic's observation and executed-chunk widths.
@@ -96,12 +100,13 @@ class DIPOAgent(nn.Module):
         grad_clip: gradient-norm clip of the critic and the actor (DIPO's 2).
     """
 
-    def __init__(self, actor: nn.Module, sac, obs_dim: int, action_dim: int, action_steps: int,
+    def __init__(self, actor: nn.Module, plain: nn.Module, sac, obs_dim: int, action_dim: int, action_steps: int,
                  action_lr: float, action_ratio: float, grad_clip: float):
         super().__init__()
         self.sac = sac
         self.actor = actor
         self.actor_target = copy.deepcopy(actor).requires_grad_(False)
+        self._target_sampler = MergedCopy(self.actor_target, plain)  # not a submodule: rebuilt from the target
         self.critic = EnsembleMLP(2, obs_dim + action_dim, sac.hidden, sac.critic_layer_norm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.action_steps, self.action_lr = action_steps, action_lr
@@ -127,7 +132,7 @@ class DIPOAgent(nn.Module):
         slice of a sequence (``method.executed``). Returns detached losses (no host sync)."""
         sac, executed = self.sac, method.executed
         with torch.no_grad():
-            next_seq = self.actor_target.sample(batch["window_next"], generator)
+            next_seq = self._target_sampler.refresh().sample(batch["window_next"], generator)
             q_next = self.q_min(batch["next_obs"], next_seq[:, executed].flatten(1), target=True)
             target = batch["reward"] + sac.gamma * (1 - batch["terminated"]) * q_next
         q_data = self.critic(torch.cat([batch["obs"], batch["actor_out"]], -1))

@@ -75,7 +75,7 @@ class DIPO(BasePolicyMethod):
         actor = copy.deepcopy(self.base.model)
         self.adapters = add_adapters(actor, self.cfg.lora_rank, self.cfg.lora_alpha)
         c = self.cfg
-        return DIPOAgent(actor, sac_cfg, self.obs_dim, self.chunk * self.act_dim, c.action_steps, c.action_lr,
+        return DIPOAgent(actor, copy.deepcopy(self.base.model), sac_cfg, self.obs_dim, self.chunk * self.act_dim, c.action_steps, c.action_lr,
                          c.action_ratio, c.grad_clip)
 
     def _chunk(self, window: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

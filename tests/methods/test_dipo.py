@@ -66,6 +66,27 @@ def test_lora_sits_on_every_unet_layer_starts_at_zero_and_the_untrained_actor_sa
     assert grads and grads <= trainable and any("lora_A" in n for n in trainable)
 
 
+def test_the_merged_target_copy_samples_as_the_adapted_model_and_follows_its_adapters():
+    from methods.finetune import MergedCopy
+
+    torch.manual_seed(0)
+    base = DiffusionPolicy(5, 3, DiffusionConfig(**DP)).eval()
+    adapted = copy.deepcopy(base)
+    add_adapters(adapted, rank=4, alpha=8)
+    merged = MergedCopy(adapted, copy.deepcopy(base))
+    obs = torch.randn(6, 2 * 5)
+    for _ in range(2):  # the adapters move (as the Polyak target's do): the refreshed copy follows
+        with torch.no_grad():
+            for name, p in adapted.named_parameters():
+                if "lora_" in name:
+                    p.add_(torch.randn_like(p) * 0.05)
+        want = adapted.sample(obs, torch.Generator().manual_seed(1))
+        got = merged.refresh().sample(obs, torch.Generator().manual_seed(1))
+        assert not torch.equal(want, base.sample(obs, torch.Generator().manual_seed(1)))
+        assert torch.allclose(got, want, atol=1e-4)
+    assert all(not p.requires_grad for p in merged.model.parameters())
+
+
 def test_the_untrained_dipo_actor_evaluated_as_the_learned_policy_is_the_base(tmp_path):
     engine = dipo_engine(tmp_path, steps=600)
     method = engine.method
