@@ -277,10 +277,20 @@ def _prepare_bases(specs, given: dict[str, str]) -> dict:
 def cmd_status(args) -> int:
     from pathlib import Path
 
-    from bench.executors import slurm_states
-    from bench.results import run_table
+    import pandas as pd
 
-    runs = run_table(args.results)
+    from bench.executors import slurm_states
+    from bench.results import run_table, sweeps
+
+    found = sweeps(args.results)
+    parts = [run_table(sweep).assign(sweep=str(sweep)) for sweep in found]
+    if len(found) > 1:  # runs under the root but in no sweep are listed too
+        inside = {str(Path(d).resolve()) for part in parts for d in part.run_dir}
+        rest = run_table(args.results)
+        rest = rest[[str(Path(d).resolve()) not in inside for d in rest.run_dir]]
+        parts.append(rest.assign(sweep="(in no sweep)"))
+    runs = pd.concat([p for p in parts if not p.empty], ignore_index=True) if any(not p.empty for p in parts) \
+        else parts[0]
     if runs.empty:
         raise BenchError(f"no runs under {args.results}")
     held = slurm_states(args.results)  # SLURM knows best whether a run's job is queued or running
@@ -292,8 +302,10 @@ def cmd_status(args) -> int:
     if args.json:
         _emit_json({"counts": counts, "runs": runs.to_dict(orient="records")})
         return 0
-    cells = runs.groupby(["task", "method", "variant"]).status.value_counts().unstack(fill_value=0)
-    print(cells.to_string())
+    for sweep, part in runs.groupby("sweep", sort=False):  # a root of several sweeps: a section each
+        if len(found) > 1:
+            print(f"\n== {sweep} ==")
+        print(part.groupby(["task", "method", "variant"]).status.value_counts().unstack(fill_value=0).to_string())
     print("total: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     for run in runs[runs.status == "failed"].itertuples():
         print(f"failed: {run.run_dir}: {run.error}")

@@ -476,6 +476,14 @@ def test_a_root_of_several_sweeps_is_tabled_and_plotted_one_sweep_at_a_time(tmp_
                           capture_output=True, text=True)
     assert plot.returncode == 0, plot.stderr[-1500:]
     assert (tmp_path / "quick" / "figures" / "curves.png").exists() and (tmp_path / "study" / "figures" / "curves.png").exists()
+    # status: a section per sweep, and runs in no sweep still counted
+    write_run(tmp_path / "loose/adroit/Door/jsrl/bet/seed=0", "adroit/Door", "jsrl", 0, np.array([0.4, 0.5, 0.6]),
+              steps)
+    status = subprocess.run([sys.executable, "-m", "bench.cli", "status", str(tmp_path)], capture_output=True, text=True)
+    assert status.returncode == 0, status.stderr
+    headers = [line for line in status.stdout.splitlines() if line.startswith("== ")]
+    assert headers == [f"== {tmp_path / 'quick'} ==", f"== {tmp_path / 'study'} ==", "== (in no sweep) =="]
+    assert "total: 5 done" in status.stdout
 
 
 def test_the_intervals_table_ranks_iqm_with_cis_improvement_and_sample_efficiency(tmp_path):
