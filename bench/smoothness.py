@@ -50,9 +50,9 @@ def action_differences(actions: np.ndarray) -> tuple[float, float]:
             float((second ** 2).mean()) if len(second) else float("nan"))
 
 
-def recorded_rollouts(engine, mode: str, episodes: int) -> list[dict]:
+def recorded_rollouts(engine, mode: str, episodes: int, policy=None) -> list[dict]:
     """Per episode: success, length and the two action differences, from one evaluation of
-    ``mode`` on the engine's fixed seeds."""
+    ``mode`` on the engine's fixed seeds; ``policy(obs)`` acts instead of the method if given."""
     method = engine.method
     n = engine.eval_env.num_envs
     current: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -60,7 +60,7 @@ def recorded_rollouts(engine, mode: str, episodes: int) -> list[dict]:
     act, reset = method.eval_act, method.reset_eval
 
     def recording_act(obs, m):
-        out = act(obs, m)
+        out = act(obs, m) if policy is None else policy(obs)
         for i in range(n):
             current[i].append(out[i].detach().clamp(-1, 1).numpy().copy())  # what the env executes
         return out
@@ -152,7 +152,8 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, progress=print
                 rows.append({"task": info["task"], "policy": label, "seed": info["seed"], **row})
             if base and engine.method.uses_base and checkpoint not in bases_done:
                 bases_done.add(checkpoint)
-                for row in recorded_rollouts(engine, "eval_base", episodes):
+                # the checkpoint's base itself (a method's own EVAL_BASE may be another policy: FISH's VINN)
+                for row in recorded_rollouts(engine, "eval_base", episodes, policy=engine.method.eval_base.act):
                     rows.append({"task": info["task"], "policy": f"base ({Path(checkpoint).parent.parent.name})",
                                  "seed": info["seed"], **row})
         finally:

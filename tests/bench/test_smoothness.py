@@ -40,3 +40,26 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
     assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # the run is untouched
+
+
+def test_the_base_row_is_the_checkpoints_base_even_from_a_fish_run_whose_step_0_is_vinn(tmp_path):
+    from tests.conftest import write_flat_npz
+    from tests.methods.test_online import TINY, tiny_base
+
+    ckpt, demos = tiny_base(tmp_path), tmp_path / "demos.npz"
+    write_flat_npz(demos, 39, 28, [30, 30])  # Door's observation and action widths
+    sets = [arg for item in TINY for arg in ("--set", item)]
+    bases = {}
+    for method in ("policy_decorator", "fish"):
+        root = tmp_path / method
+        done = subprocess.run([sys.executable, "-m", "bench.cli", "train", "adroit/Door", "--method", method, "--base",
+                               "mlp", "--base-ckpt", str(ckpt), "--demos", str(demos), "--steps", "400",
+                               "--out", str(root / "adroit/Door" / method / "mlp/seed=0"), *sets],
+                              capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-1500:]
+        result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(root), "--episodes", "4",
+                                 "--json"], capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr[-1500:]
+        bases[method] = next(r for r in json.loads(result.stdout) if r["policy"].startswith("base"))
+    # the same checkpoint on the same fixed seeds: the same base, not FISH's nearest-neighbour policy
+    assert bases["fish"] == bases["policy_decorator"]
