@@ -372,7 +372,16 @@ def cmd_plot(args) -> int:
 
 def cmd_table(args) -> int:
     from bench.results import load_results, sweeps
-    from bench.tables import curves, intervals, render, render_curves, render_intervals, render_timing, summary, timing
+    from bench.tables import (
+        curves,
+        intervals,
+        render,
+        render_curves,
+        render_intervals,
+        render_timing,
+        summary,
+        timing,
+    )
 
     if not 0 < args.threshold <= 1:
         raise BenchError(f"--threshold is a success rate in (0, 1], got {args.threshold}")

@@ -23,6 +23,7 @@ the one the base acts with. The critic sees actions in the model's normalised un
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -33,7 +34,7 @@ from methods.replay import ReplayBuffer
 from methods.sac import EnsembleMLP
 
 
-def action_gradient(q: callable, actions: torch.Tensor, steps: int, lr: float, max_norm: float) -> torch.Tensor:
+def action_gradient(q: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor, steps: int, lr: float, max_norm: float) -> torch.Tensor:
     """DIPO's relabelling: ``steps`` Adam steps (a fresh optimiser per batch, eps 1e-5) on the
     summed loss -q(actions), the batch's whole gradient clipped to ``max_norm``, actions clamped
     to [-1, 1] after each step. ``q``: (B, dim) -> (B,). Returns the improved actions, detached."""

@@ -72,11 +72,10 @@ class DIPO(BasePolicyMethod):
         return {"window": self.window_dim, "window_next": self.window_dim}
 
     def make_agent(self, sac_cfg):
-        actor = copy.deepcopy(self.base.model)
-        self.adapters = add_adapters(actor, self.cfg.lora_rank, self.cfg.lora_alpha)
-        c = self.cfg
-        return DIPOAgent(actor, copy.deepcopy(self.base.model), sac_cfg, self.obs_dim, self.chunk * self.act_dim, c.action_steps, c.action_lr,
-                         c.action_ratio, c.grad_clip)
+        c, actor = self.cfg, copy.deepcopy(self.base.model)
+        self.adapters = add_adapters(actor, c.lora_rank, c.lora_alpha)
+        return DIPOAgent(actor, copy.deepcopy(self.base.model), sac_cfg, self.obs_dim, self.chunk * self.act_dim,
+                         c.action_steps, c.action_lr, c.action_ratio, c.grad_clip)
 
     def _chunk(self, window: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(sequence (n, pred, A) in model units, its executed chunk as env actions (n, chunk, A))."""
