@@ -11,7 +11,6 @@ to regenerate them.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -90,29 +89,16 @@ def recorded_rollouts(engine, mode: str, episodes: int, policy=None) -> list[dic
     return rows
 
 
-def _overrides(config: dict) -> list[str]:
-    """``--set`` strings that resolve the stored config again."""
-    out = []
-    for section in ("engine", "sac", "ppo", "method"):
-        for key, value in (config.get(section) or {}).items():
-            text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
-            out.append(f"{section}.{key}={text}")
-    for key in ("backbone", "base_rollout"):
-        if key in config and config[key] is not None:
-            out.append(f"{key}={config[key]}")
-    return out
-
-
 def engine_from_run(run_dir: Path, eval_episodes: int):
     """The engine of a stored run, resumed from its last checkpoint, writing nothing."""
-    from bench.training import build_engine, load_base, resolve
+    from bench.training import build_engine, load_base, resolve, stored_overrides
     from tasks.registry import get_task
 
     stored = rundir.read_json(run_dir / rundir.CONFIG)
     info = rundir.read_json(run_dir / rundir.INFO)
     config = stored["config"]
     resolved = resolve(config["task"], config["method_name"], config["base"], config["seed"],
-                       config["base_profile"], overrides=_overrides(config) + [f"engine.eval_episodes={eval_episodes}"])
+                       config["base_profile"], overrides=stored_overrides(config) + [f"engine.eval_episodes={eval_episodes}"])
     make_base, chunk = None, 1
     if resolved.base:
         checkpoint = stored.get("base_checkpoint")

@@ -84,6 +84,22 @@ def base_archs() -> list[str]:
     return list(ARCHITECTURES)
 
 
+def stored_overrides(config: dict, skip: tuple[str, ...] = ()) -> list[str]:
+    """``--set`` strings that resolve a run's stored config (config.json's ``config``) again,
+    leaving out the keys in ``skip`` (e.g. ``engine.total_steps``)."""
+    out = []
+    for section in ("engine", "sac", "ppo", "method"):
+        for key, value in (config.get(section) or {}).items():
+            if f"{section}.{key}" in skip:
+                continue
+            text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
+            out.append(f"{section}.{key}={text}")
+    for key in ("backbone", "base_rollout"):
+        if config.get(key) is not None and key not in skip:
+            out.append(f"{key}={config[key]}")
+    return out
+
+
 def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, profile: str = "quick",
             steps: int | None = None, overrides: list[str] | None = None) -> RunConfig:
     """The run's config: defaults, then the profile, then the method's ``run_defaults``, then

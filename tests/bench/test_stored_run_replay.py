@@ -14,21 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from bench.training import cpu_model
+from bench.training import cpu_model, stored_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 STORED = ROOT / "results" / "pen_comparison" / "adroit" / "Pen" / "policy_decorator" / "mlp" / "seed=0"
 REPLAY_STEPS = 4000  # two training-log rows, the first 2000 with updates
-
-
-def _overrides(section: str, values: dict) -> list[str]:
-    out = []
-    for key, value in values.items():
-        if section == "engine" and key == "total_steps":
-            continue
-        text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
-        out += ["--set", f"{section}.{key}={text}"]
-    return out
 
 
 def _rows(path: Path, upto: int) -> list[tuple]:
@@ -56,8 +46,7 @@ def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
     command = [sys.executable, "-m", "bench.cli", "train", config["task"], "--method", config["method_name"],
                "--base", config["base"], "--base-ckpt", str(checkpoint), "--seed", str(config["seed"]),
                "--profile", run["profile"], "--steps", str(REPLAY_STEPS), "--out", str(tmp_path / "replay"),
-               *_overrides("engine", config["engine"]), *_overrides("sac", config["sac"]),
-               *_overrides("method", config["method"])]
+               *[arg for item in stored_overrides(config, skip=("engine.total_steps",)) for arg in ("--set", item)]]
     done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
     stored = _rows(STORED / "train.csv", REPLAY_STEPS)
