@@ -168,8 +168,9 @@ class LocalPool:
 
 
 def run_progress(spec: RunSpec, out: Path) -> str:
-    """One running run's progress from its own files: env steps of its total, its last
-    evaluation's success, and an ETA from its logged env-steps/s ('' before it has logged)."""
+    """One running run's progress from its own files: env steps of its total (in an offline
+    phase, its updates so far), its last evaluation's success, and an ETA from its logged
+    env-steps/s ('' before it has logged)."""
     run_dir = spec.run_dir(out)
     state = rundir.inspect(run_dir)
     total = state.engine.get("total_steps")
@@ -183,6 +184,12 @@ def run_progress(spec: RunSpec, out: Path) -> str:
     text = f"{spec.method} seed={spec.seed}: {steps:,}/{total:,}"
     if state.evals:
         text += f", success {float(state.evals[-1]['success_once']):.2f}"
+    last = {r["key"]: float(r["value"]) for r in rows}  # each key's latest value
+    if steps == 0 and last.get("offline_updates", 0) < last.get("offline_total", 0):  # still in its offline phase
+        done, todo = int(last["offline_updates"]), int(last["offline_total"])
+        text += f", offline phase {done:,}/{todo:,} updates"
+        if last.get("update_seconds"):
+            text += f", ETA {(todo - done) * last['update_seconds'] / done / 60:.0f} min to its first env step"
     sps = [float(r["value"]) for r in rows if r["key"] == "sps"]
     if sps and sps[-1] > 0:
         text += f", ETA {(total - steps) / sps[-1] / 60:.0f} min"

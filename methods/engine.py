@@ -337,9 +337,15 @@ class Engine:
         checkpoint, so a resumed run never repeats it."""
         c, total = self.count, self.method.pretrain_updates
         if total:
+            every, next_log = max(1, total // 20), 0  # long phases (Cal-QL's 20k updates) say how far they are
             while c.updates < total:
                 self._update_round(min(self.sac.updates_per_round, total - c.updates), pretraining=True)
-            self.log_row()
+                if c.updates >= next_log + every or c.updates == total:
+                    next_log = c.updates
+                    self.log_row({"offline_updates": c.updates, "offline_total": total})
+                    if self.progress:
+                        print(f"[{self.label}] offline phase: {c.updates}/{total} updates", file=sys.stderr,
+                              flush=True)
         c.pretrained = True
         if total:
             self.checkpoint()
@@ -480,9 +486,9 @@ class Engine:
     def base_seconds(self) -> float:
         return self.base_seconds_offset + self.method.base_seconds()
 
-    def log_row(self) -> None:
+    def log_row(self, extra: dict[str, float] | None = None) -> None:
         w, c = self.window, self.count
-        values: dict[str, float] = {}
+        values: dict[str, float] = dict(extra or {})
         if w.success:
             values.update(train_success=sum(w.success) / len(w.success), train_return=sum(w.returns) / len(w.returns),
                           train_length=sum(w.lengths) / len(w.lengths), train_episodes=len(w.success))

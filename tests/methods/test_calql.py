@@ -127,3 +127,30 @@ def test_the_offline_target_is_cqls_max_backup_and_the_online_one_sacs(tmp_path)
     agent.update(online, method, torch.Generator().manual_seed(1))  # as the engine's online rounds call it
     assert seen == [(10, False), (None, None)]  # None: the config's, 1 sample with the entropy backup
     engine.close()
+
+
+def test_a_long_offline_phase_logs_its_progress_and_the_sweep_line_shows_it(tmp_path):
+    import json
+    import types
+
+    from bench import rundir
+    from bench.executors import run_progress
+
+    dataset, _ = record_door()
+    engine = calql_engine(tmp_path, dataset, steps=400)
+    engine.run()
+    offline = [(r["env_step"], r["value"]) for r in engine.train_rows if r["key"] == "offline_updates"]
+    assert [u for _, u in offline] == [4, 8, 12, 16, 20, 24] and {s for s, _ in offline} == {0}  # every round here
+    engine.close()
+    # the run's own records half-way through its offline phase: the sweep line reads them
+    run_dir = tmp_path / "run"
+    (run_dir / rundir.CONFIG).write_text(json.dumps({"config": {"engine": {"total_steps": 400}}}))
+    # each log row's keys are contiguous, offline_updates first: cut where the row at 16 updates starts
+    half = engine.train_rows[:next(i for i, r in enumerate(engine.train_rows)
+                                   if r["key"] == "offline_updates" and r["value"] == 16)]
+    rundir.atomic_write(run_dir / rundir.TRAIN, "env_step,wall_time,key,value\n" + "".join(
+        f"{r['env_step']},{r['wall_time']},{r['key']},{r['value']}\n" for r in half))
+    (run_dir / rundir.EVALS).unlink(missing_ok=True)
+    spec = types.SimpleNamespace(method="calql", seed=0, run_dir=lambda out: run_dir)
+    line = run_progress(spec, tmp_path)
+    assert line.startswith("calql seed=0: 0/400, offline phase 12/24 updates, ETA ")
