@@ -98,9 +98,11 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
             mean, std = cell.mean().to_numpy(), cell.std(ddof=0).to_numpy()
             ax.plot(steps, mean, color=colors[label], label=label, lw=1.8)
             ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.18, lw=0)
-        if not any(method == "base" for method, _, _ in algos):  # else the base's own curve says it
-            base = task_rows.iloc[:, 0].mean()
-            ax.axhline(base, ls="--", color="0.35", lw=1.2, label="base policy (step 0)")
+        starts = task_rows.iloc[:, 0].groupby(level=["method", "variant"]).mean()
+        # one base line only where every curve starts from the same base (the fine-tuners' modified
+        # base starts elsewhere) and the base's own curve is not drawn
+        if not any(method == "base" for method, _, _ in algos) and np.ptp(starts.to_numpy()) < 1e-9:
+            ax.axhline(starts.iloc[0], ls="--", color="0.35", lw=1.2, label="base policy (step 0)")
         ax.set_title(task, fontsize=11)
         ax.set_ylim(-0.03, 1.03)
         ax.set_xlabel("env steps")

@@ -527,3 +527,20 @@ def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_
     assert fig.axes[0].get_legend() is not None  # one panel: the legend sits beside it
     colours = _colors([f"m{i}" for i in range(12)])  # more methods than tab10 has colours
     assert len(set(colours.values())) == 12
+
+
+def test_the_dashed_base_line_is_drawn_only_where_every_curve_starts_from_one_base(tmp_path):
+    from bench.plots import build_curves
+
+    steps = np.array([0, 100, 200])
+
+    def labels(root, runs):
+        for method, variant, start in runs:
+            write_run(root / "adroit/Pen" / method / variant / "seed=0", "adroit/Pen", method, 0,
+                      np.array([start, 0.5, 0.7]), steps)
+        return build_curves(align(load_results(root), warn=lambda *a, **k: None)).axes[0].get_legend_handles_labels()[1]
+
+    same = labels(tmp_path / "same", [("policy_decorator", "mlp", 0.6), ("residual_rl", "mlp", 0.6)])
+    assert same[-1] == "base policy (step 0)"
+    mixed = labels(tmp_path / "mixed", [("policy_decorator", "mlp", 0.6), ("ppo_finetune", "mlp-modified", 0.5)])
+    assert "base policy (step 0)" not in mixed  # an average of two bases' step 0 would be nobody's base
