@@ -172,8 +172,8 @@ def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str 
     from bench import aggregate
 
     curves = align(table, metric, warn=warn)
-    final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
-    full, _, steps = aggregate.score_arrays(curves, final_only=False)
+    full, tasks, steps = aggregate.score_arrays(curves, final_only=False)
+    final = {name: scores[:, :, -1] for name, scores in full.items()}  # what final_only=True returns
     est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
     ref = next((n for n in final if n.split("/")[0] == reference), None)
     poi = aggregate.probability_of_improvement(final, ref, reps=reps, cache_dir=cache_dir) if ref else {}
