@@ -2,7 +2,10 @@
 
 1. our Policy Decorator loop (4 envs, 3x256 nets, batch 1024, UTD 0.25, training every 64);
 2. stable-baselines3 SAC with the same networks, batch, UTD and 4 envs (no base policy);
-3. the physical limit: env stepping + base inference + the mandated updates, each timed alone.
+3. the machine's limit: env stepping + base inference, each timed alone, plus the mandated
+   updates at the machine's matmul rate: every matrix product of one update (forward and backward,
+   FLOPs counted) replayed alone at its own shapes and thread count (``benchmarks/hardware.py``),
+   nothing else. Our own update, timed alone, is printed beside it.
 
     python benchmarks/throughput.py --task adroit/Door --base bet --steps 4000 --threads 2
     python benchmarks/throughput.py --task maniskill/StackCube --base bet --no-sb3
@@ -24,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from hardware import cpu_isa, record_gemms, time_gemms
 
 NETS = dict(hidden="[256,256,256]", batch=1024, training_freq=64, utd=0.25)
 
@@ -129,9 +134,37 @@ def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str 
         out = agent.update(buffer.sample(cfg.batch_size, g), method, g)
     float(out["critic_loss"])
     update_s = (time.perf_counter() - start) / n
-    per_step = env_s + base_s + NETS["utd"] * update_s
+    gemms = time_gemms(record_gemms(lambda: agent.update(buffer.sample(cfg.batch_size, g), method, g)))
+    per_step = env_s + base_s + NETS["utd"] * gemms["gemm_seconds"]
     return {"env_step_s": env_s, "base_per_env_step_s": base_s, "update_s": update_s,
+            "update_gemm_s": gemms["gemm_seconds"], "update_gflop": gemms["gemm_flops"] / 1e9,
+            "gemms_per_update": gemms["gemms"], "gemm_gflops_per_s": gemms["gflops_per_s"],
+            "ours_alone_env_steps_per_s": 1 / (env_s + base_s + NETS["utd"] * update_s),
             "env_steps_per_s": 1 / per_step}
+
+
+def table(result: dict) -> str:
+    """The comparison as a Markdown table, the machine in its caption."""
+    lim, ours_sps = result["limit"], result["ours"]["env_steps_per_s"]
+    ms = result["ours"]["seconds_per_env_step"]
+    rows = [("our loop", ours_sps, f"{ms['collect_excl_base'] * 1e3:.1f} / {ms['base'] * 1e3:.1f} / "
+             f"{ms['update'] * 1e3:.1f} ms per env step (env+actor / base / updates)"),
+            ("our parts, each timed alone", lim["ours_alone_env_steps_per_s"],
+             f"one update {lim['update_s'] * 1e3:.1f} ms"),
+            ("the machine's limit", lim["env_steps_per_s"],
+             f"env {lim['env_step_s'] * 1e3:.1f} + base {lim['base_per_env_step_s'] * 1e3:.1f} ms per step; an update's "
+             f"{lim['gemms_per_update']} matmuls ({lim['update_gflop']:.2f} GFLOP) alone {lim['update_gemm_s'] * 1e3:.1f} ms "
+             f"at {lim['gemm_gflops_per_s']:.0f} GFLOP/s")]
+    if "sb3" in result:
+        rows.insert(1, ("stable-baselines3 SAC (same nets, batch, UTD, envs; no base)", result["sb3"]["env_steps_per_s"], ""))
+    isa = result["machine"]
+    lines = [f"{result['task']}, {result['base']} base, batch {result['batch']}, UTD {result['utd']}, {result['threads']} "
+             f"threads; CPU: {isa['cpu']} ({', '.join(isa['isa']) or 'no AVX2'}; torch {isa['torch_capability']})", "",
+             "| | env-steps/s | notes |", "|---|---|---|"]
+    lines += [f"| {name} | {sps:.1f} | {note} |" for name, sps, note in rows]
+    lines += ["", f"ours / limit: {ours_sps / lim['env_steps_per_s']:.0%} of the limit"
+              + (f"; ours / SB3: {ours_sps / result['sb3']['env_steps_per_s']:.2f}x" if "sb3" in result else "")]
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -151,9 +184,10 @@ def main() -> None:
     args = parser.parse_args()
     from bench.training import cpu_model
 
+    torch.set_num_threads(args.threads)
     result = {"task": args.task, "base": args.base, "threads": args.threads, "method": args.method,
-              "cpu": cpu_model(), **NETS}
-    print("cpu:", result["cpu"], flush=True)
+              "cpu": cpu_model(), "machine": cpu_isa(), **NETS}
+    print("cpu:", result["cpu"], result["machine"]["isa"], flush=True)
     if args.method != "policy_decorator":
         result["ours"] = ours(args.task, args.base, args.warm, args.steps, args.threads, args.base_ckpt, args.demos,
                               args.method, tuple(args.set))
@@ -171,10 +205,7 @@ def main() -> None:
         print("sb3:", json.dumps(result["sb3"]), flush=True)
     if args.only_sb3:
         return
-    ours_sps, lim = result["ours"]["env_steps_per_s"], result["limit"]["env_steps_per_s"]
-    print(f"ours {ours_sps:.1f} env-steps/s, limit {lim:.1f} (overhead {lim / ours_sps - 1:+.0%})"
-          + (f", SB3 {result['sb3']['env_steps_per_s']:.1f} (ours/SB3 {ours_sps / result['sb3']['env_steps_per_s']:.2f}x)"
-             if "sb3" in result else ""))
+    print(table(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=2, default=str))
 

@@ -31,7 +31,7 @@ from torch.nn import functional as F
 
 from methods.finetune import MergedCopy
 from methods.replay import ReplayBuffer
-from methods.sac import EnsembleMLP
+from methods.sac import EnsembleMLP, adam
 
 
 def action_gradient(q: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor, steps: int, lr: float, max_norm: float) -> torch.Tensor:
@@ -115,8 +115,8 @@ class DIPOAgent(nn.Module):
         self.grad_clip = grad_clip
         pairs = [(p, t) for p, t in zip(actor.parameters(), self.actor_target.parameters()) if p.requires_grad]
         self.trainable, self.trainable_target = [p for p, _ in pairs], [t for _, t in pairs]  # the rest is frozen
-        self.actor_optim = torch.optim.Adam(self.trainable, lr=sac.actor_lr, eps=1e-5)
-        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=sac.critic_lr, eps=1e-5)
+        self.actor_optim = adam(self.trainable, sac.actor_lr, sac, eps=1e-5)
+        self.critic_optim = adam(self.critic.parameters(), sac.critic_lr, sac, eps=1e-5)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor_optim": self.actor_optim, "critic_optim": self.critic_optim}

@@ -33,6 +33,7 @@ run extended to more steps continues as if it had been asked for them from the s
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
@@ -50,6 +51,7 @@ from methods.replay import NStepReturns, ReplayBuffer
 from methods.sac import SACAgent, SACConfig
 
 CHECKPOINT_FORMAT = 2
+PRECISIONS = ("fp32", "bf16")
 
 
 class Diverged(RuntimeError):
@@ -83,6 +85,11 @@ class EngineConfig:
         reward_shift: added to each decision's summed reward (-1: sparse success -> {-1, 0}).
         threads: CPU threads of torch and of numpy's BLAS (None: their defaults).
         tensorboard: also write the logged metrics as TensorBoard events (the CSVs stay the record).
+        precision: ``fp32``, or ``bf16``: the updates under bfloat16 autocast (weights, optimiser
+            state and buffer stay fp32). Faster only where the CPU has AMX or on a GPU; it changes
+            the numbers, so no profile turns it on (``benchmarks/update_profile.py`` measures it).
+        compile: ``torch.compile`` the off-policy update (compiles for tens of seconds first; fused
+            elementwise ops round differently, so it is an option, off by default).
     """
 
     total_steps: int | None = None
@@ -96,8 +103,12 @@ class EngineConfig:
     reward_shift: float = -1.0
     threads: int | None = None
     tensorboard: bool = False
+    precision: str = "fp32"
+    compile: bool = False
 
     def __post_init__(self):
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",
                      "checkpoint_every", "log_every"):
             value = getattr(self, name)
@@ -175,6 +186,9 @@ class Engine:
                 self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                                       method.critic_action_dim, actor=method.make_actor(sac))
         method.agent = self.agent
+        self._agent_update = None
+        if self.agent is not None and ppo is None:
+            self._agent_update = torch.compile(self.agent.update) if cfg.compile else self.agent.update
         self.buffer = None
         if method.learns:
             fields = {"obs": train_env.obs_dim, "next_obs": train_env.obs_dim, "actor_out": method.actor_out_dim,
@@ -350,26 +364,35 @@ class Engine:
         if total:
             self.checkpoint()
 
+    def _precision(self):
+        """The updates' autocast context (``engine.precision``); fp32 adds none."""
+        if self.cfg.precision == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
     def _update_round(self, updates: int | None = None, pretraining: bool = False) -> None:
         start = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
         actor = self.count.updates >= self.sac.critic_warmup
         updates = updates or self.sac.updates_per_round
-        for _ in range(updates):
-            if pretraining:
-                batch = self.offline.sample(self.sac.batch_size, self.generator) if self.offline is not None else None
-                losses = self.method.pretrain_update(self.agent, batch, self.generator)
-            else:
-                losses = self.agent.update(self._sample(), self.method, self.generator, actor)
-            for key, value in losses.items():
-                sums[key] = sums[key] + value if key in sums else value
+        with self._precision():
+            for _ in range(updates):
+                if pretraining:
+                    batch = (self.offline.sample(self.sac.batch_size, self.generator)
+                             if self.offline is not None else None)
+                    losses = self.method.pretrain_update(self.agent, batch, self.generator)
+                else:
+                    losses = self._agent_update(self._sample(), self.method, self.generator, actor)
+                for key, value in losses.items():
+                    sums[key] = sums[key] + value if key in sums else value
         self._account(sums, updates, start)
 
     def _ppo_update(self) -> None:
         """PPO on the complete rollout, which then starts anew."""
         start = time.perf_counter()
         rows = {key: value[:len(self.buffer)] for key, value in self.buffer.data.items()}
-        means, updates = self.agent.update(rows, self.env.num_envs, self.method, self.generator)
+        with self._precision():
+            means, updates = self.agent.update(rows, self.env.num_envs, self.method, self.generator)
         self.buffer.pos = self.buffer.size = 0
         self._account({key: value * updates for key, value in means.items()}, updates, start)
 

@@ -128,7 +128,7 @@ class PPOAgent(nn.Module):
         self.actor = actor if actor is not None else GaussianActor(actor_in, actor_out, cfg.hidden, cfg.init_log_std)
         self.value = _mlp([value_obs, *cfg.hidden, 1])
         self.params = [p for p in self.parameters() if p.requires_grad]
-        self.optim = torch.optim.Adam(self.params, lr=cfg.lr, eps=1e-5)
+        self.optim = torch.optim.Adam(self.params, lr=cfg.lr, eps=1e-5, foreach=True)  # the loop's numbers, fewer ops
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"optim": self.optim}

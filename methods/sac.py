@@ -65,6 +65,9 @@ class SACConfig:
             is computed on a target copy of it).
         noise_clip: with ``fixed_std``, the noise of the target's and the actor loss's samples is
             clipped to +-noise_clip (DrQ-v2's target smoothing); exploration noise is not.
+        fused_adam: one fused Adam kernel per optimiser instead of the multi-tensor (foreach) Adam,
+            which gives the plain loop's numbers bit for bit; fused rounds differently (~3e-8 per
+            step), so it is an option (``benchmarks/update_profile.py`` measures it).
     """
 
     gamma: float = 0.97
@@ -95,6 +98,7 @@ class SACConfig:
     fixed_std: float | None = None
     noise_clip: float = 0.3
     critic_trunk: int | None = None
+    fused_adam: bool = False
 
     def __post_init__(self):
         if not 0 < self.gamma <= 1:
@@ -245,6 +249,11 @@ class EnsembleMLP(nn.Module):
         return torch.stack(norms)
 
 
+def adam(params, lr: float, cfg: SACConfig, **kwargs) -> torch.optim.Adam:
+    """Adam as the config asks: multi-tensor (the per-tensor loop's numbers, fewer ops) or fused."""
+    return torch.optim.Adam(params, lr=lr, **({"fused": True} if cfg.fused_adam else {"foreach": True}), **kwargs)
+
+
 class SACAgent(nn.Module):
     """Actor, critic ensemble, targets, entropy coefficient and their optimisers."""
 
@@ -268,10 +277,10 @@ class SACAgent(nn.Module):
         self.log_entropy_coef = nn.Parameter(torch.tensor(math.log(cfg.init_entropy_coef)))
         self.target_entropy = float(-actor_out if cfg.target_entropy is None else cfg.target_entropy)
         self.to(device)
-        self.actor_optim = torch.optim.Adam([p for p in self.actor.parameters() if p.requires_grad], lr=cfg.actor_lr)
-        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.actor_optim = adam([p for p in self.actor.parameters() if p.requires_grad], cfg.actor_lr, cfg)
+        self.critic_optim = adam(self.critic.parameters(), cfg.critic_lr, cfg)
         entropy_lr = cfg.critic_lr if cfg.entropy_lr is None else cfg.entropy_lr
-        self.entropy_optim = torch.optim.Adam([self.log_entropy_coef], lr=entropy_lr)
+        self.entropy_optim = adam([self.log_entropy_coef], entropy_lr, cfg)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor_optim": self.actor_optim, "critic_optim": self.critic_optim,
