@@ -347,11 +347,14 @@ class Engine:
 
     def pretrain(self) -> None:
         """The method's offline phase (``pretrain_updates``): updates on offline batches alone
-        before the first env step, so the step-0 evaluation is the pretrained policy; then a
-        checkpoint, so a resumed run never repeats it."""
+        before the first env step, so the step-0 evaluation is the pretrained policy. Long phases
+        (Cal-QL's 20k updates, hours on a CPU) log and checkpoint every 5% of the way, without a
+        cut (no episode has started), so a run killed there resumes where it was, exactly; a
+        checkpoint at the end means a resumed run never repeats the phase."""
         c, total = self.count, self.method.pretrain_updates
         if total:
-            every, next_log = max(1, total // 20), 0  # long phases (Cal-QL's 20k updates) say how far they are
+            every = max(1, total // 20)
+            next_log = c.updates  # a resumed phase checkpointed where it last logged
             while c.updates < total:
                 self._update_round(min(self.sac.updates_per_round, total - c.updates), pretraining=True)
                 if c.updates >= next_log + every or c.updates == total:
@@ -360,6 +363,8 @@ class Engine:
                     if self.progress:
                         print(f"[{self.label}] offline phase: {c.updates}/{total} updates", file=sys.stderr,
                               flush=True)
+                    if c.updates < total:
+                        self.checkpoint(cut=False)
         c.pretrained = True
         if total:
             self.checkpoint()

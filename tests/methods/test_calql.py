@@ -154,3 +154,40 @@ def test_a_long_offline_phase_logs_its_progress_and_the_sweep_line_shows_it(tmp_
     spec = types.SimpleNamespace(method="calql", seed=0, run_dir=lambda out: run_dir)
     line = run_progress(spec, tmp_path)
     assert line.startswith("calql seed=0: 0/400, offline phase 12/24 updates, ETA ")
+
+
+def test_a_run_killed_in_its_offline_phase_resumes_there_exactly(tmp_path):
+    """The offline phase checkpoints every 5% of its updates (here every round of 4): a run killed
+    after the checkpoint at 12 of 24 updates resumes from it, not from scratch, and ends with
+    the uninterrupted run's weights and logs."""
+    dataset, _ = record_door()
+    whole = calql_engine(tmp_path / "whole", dataset, steps=400)
+    whole.run()
+    weights = torch.cat([p.flatten() for p in whole.agent.parameters()])
+    whole.close()
+
+    class Killed(Exception):
+        pass
+
+    part = calql_engine(tmp_path / "part", dataset, steps=400)
+    save = part.store.save_checkpoint
+
+    def save_then_die(state):
+        save(state)
+        if state["counters"]["updates"] == 12:
+            raise Killed
+    part.store.save_checkpoint = save_then_die
+    with pytest.raises(Killed):
+        part.run()
+    part.close()
+    resumed = calql_engine(tmp_path / "part", dataset, steps=400)
+    done_before = []
+    resumed.method.pretrain_update = (lambda update: lambda *a: done_before.append(1) or update(*a))(
+        resumed.method.pretrain_update)
+    resumed.run()
+    assert len(done_before) == 12  # the 12 remaining offline updates, not all 24
+    assert torch.equal(torch.cat([p.flatten() for p in resumed.agent.parameters()]), weights)
+    drop_timing = lambda rows: [(r["env_step"], r["key"], r["value"]) for r in rows  # noqa: E731
+                                if r["key"] != "sps" and not r["key"].endswith("_seconds")]
+    assert drop_timing(resumed.train_rows) == drop_timing(whole.train_rows)
+    resumed.close()
