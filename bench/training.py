@@ -367,8 +367,9 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
                         generator=torch.Generator().manual_seed(config.seed + 2), demos=demos,
                         backbone=config.backbone)
-    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1)
-    train_env = make_vec_env(spec, config.engine.num_envs, config.seed) if cls.learns else eval_env
+    workers = config.engine.env_workers
+    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1, workers=workers)
+    train_env = make_vec_env(spec, config.engine.num_envs, config.seed, workers=workers) if cls.learns else eval_env
     try:
         method = cls(config.method, ctx)
         return Engine(config.engine, config.sac, method, train_env, eval_env, store, config.seed,

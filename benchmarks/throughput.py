@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from hardware import cpu_isa, record_gemms, time_gemms
 
 NETS = dict(hidden="[256,256,256]", batch=1024, training_freq=64, utd=0.25)

@@ -17,7 +17,6 @@ import json
 import time
 
 import torch
-
 from hardware import cpu_isa, record_gemms, time_gemms
 
 

@@ -88,6 +88,9 @@ class EngineConfig:
         precision: ``fp32``, or ``bf16``: the updates under bfloat16 autocast (weights, optimiser
             state and buffer stay fp32). Faster only where the CPU has AMX or on a GPU; it changes
             the numbers, so no profile turns it on (``benchmarks/update_profile.py`` measures it).
+        env_workers: 0 steps the simulators in the training process; W > 0 steps the training
+            envs (and, separately, the evaluation envs) in W worker processes each, all at once,
+            with the same results (``tasks.workers``), for nodes with more cores than runs.
         compile: ``torch.compile`` the off-policy update (compiles for tens of seconds first; fused
             elementwise ops round differently, so it is an option, off by default).
     """
@@ -104,9 +107,12 @@ class EngineConfig:
     threads: int | None = None
     tensorboard: bool = False
     precision: str = "fp32"
+    env_workers: int = 0
     compile: bool = False
 
     def __post_init__(self):
+        if self.env_workers < 0:
+            raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",

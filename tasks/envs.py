@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +24,7 @@ import torch
 
 from tasks.errors import BenchError
 from tasks.registry import TaskSpec, get_task, gym_id, suite_module
+from tasks.workers import LocalEnvs, WorkerEnvs
 
 
 @dataclass(frozen=True)
@@ -141,22 +143,23 @@ SparseSuccessEnv = TaskEnv  # its former name
 
 
 class VecTaskEnv:
-    """N envs of one task, stepped in this process, with torch tensors in and out.
+    """N envs of one task, with torch tensors in and out; their simulators step in this process
+    or in worker processes (``tasks.workers``), with the same results either way.
 
     Args:
         spec: the task.
-        envs: single envs from ``make_env`` (``TaskEnv``s).
+        envs: single envs from ``make_env`` (``TaskEnv``s), or a pool that holds them
+            (``tasks.workers.WorkerEnvs``).
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
         make: builds one more such env (``renew`` rebuilds the simulators with it).
     """
 
-    def __init__(self, spec: TaskSpec, envs: list[gym.Env], seed: int,
+    def __init__(self, spec: TaskSpec, envs: list[gym.Env] | WorkerEnvs, seed: int,
                  make: Callable[[], gym.Env] | None = None):
         self.spec = spec
-        self.envs = envs
-        self._make = make
+        self._pool = LocalEnvs(make, envs) if isinstance(envs, list) else envs
         self.seed = seed
-        self.num_envs = len(envs)
+        self.num_envs = len(self._pool)
         self.obs_dim = spec.obs_dim
         self.act_dim = spec.act_dim
         self.horizon = spec.horizon
@@ -165,28 +168,36 @@ class VecTaskEnv:
         self.current_seeds = [0] * self.num_envs
         self._obs = np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
 
-    def _reset_one(self, i: int, seed: int | None = None) -> np.ndarray:
-        if seed is None:
-            seed = episode_seed(self.seed, i, self.episode_counts[i])
-            self.episode_counts[i] += 1
-        self.current_seeds[i] = seed
-        obs, _ = self.envs[i].reset(seed=seed)
-        if obs.shape != (self.obs_dim,):
-            raise BenchError(f"{self.spec.id}: env returned obs of shape {obs.shape}, "
-                             f"the registry says ({self.obs_dim},)")
-        self._obs[i] = obs
-        return obs
+    @property
+    def envs(self) -> list[gym.Env]:
+        """The simulators, where they live in this process."""
+        if not isinstance(self._pool, LocalEnvs):
+            raise AttributeError("these envs live in worker processes")
+        return self._pool.envs
+
+    def _reset_some(self, indices: list[int], seeds: list[int] | None = None) -> None:
+        """New episodes in envs ``indices``: with ``seeds``, or the next of each env's sequence."""
+        if seeds is None:
+            seeds = []
+            for i in indices:
+                seeds.append(episode_seed(self.seed, i, self.episode_counts[i]))
+                self.episode_counts[i] += 1
+        for i, obs in zip(indices, self._pool.reset(indices, seeds), strict=True):
+            if obs.shape != (self.obs_dim,):
+                raise BenchError(f"{self.spec.id}: env returned obs of shape {obs.shape}, "
+                                 f"the registry says ({self.obs_dim},)")
+            self._obs[i] = obs
+        for i, seed in zip(indices, seeds, strict=True):
+            self.current_seeds[i] = int(seed)
 
     def reset(self) -> torch.Tensor:
         """Start a new episode in every env (seeds continue the deterministic sequence)."""
-        for i in range(self.num_envs):
-            self._reset_one(i)
+        self._reset_some(list(range(self.num_envs)))
         return torch.from_numpy(self._obs.copy())
 
     def reset_envs(self, indices: list[int], seeds: list[int]) -> torch.Tensor:
         """Reset chosen envs with explicit seeds (fixed evaluation seeds); returns all obs."""
-        for i, s in zip(indices, seeds, strict=True):
-            self._reset_one(i, int(s))
+        self._reset_some(list(indices), [int(s) for s in seeds])
         return torch.from_numpy(self._obs.copy())
 
     def step(self, actions: torch.Tensor | np.ndarray, active: np.ndarray | None = None) -> StepResult:
@@ -200,18 +211,17 @@ class VecTaskEnv:
         reward, success = np.zeros(n, np.float32), np.zeros(n, bool)
         terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
         final_obs = self._obs.copy()
-        episodes = []
-        for i, env in enumerate(self.envs):
-            if active is not None and not active[i]:
-                continue
-            obs, reward[i], terminated[i], truncated[i], info = env.step(actions[i])
+        episodes, ended = [], []
+        stepping = [i for i in range(n) if active is None or active[i]]
+        for i, (obs, reward[i], terminated[i], truncated[i], info) in zip(
+                stepping, self._pool.step(stepping, actions), strict=True):
             success[i] = info["success"]
-            final_obs[i] = obs
+            final_obs[i] = self._obs[i] = obs
             if terminated[i] or truncated[i]:
                 episodes.append(EpisodeResult(env_index=i, seed=self.current_seeds[i], **info["episode"]))
-                if self.autoreset:
-                    obs = self._reset_one(i)
-            self._obs[i] = obs
+                ended.append(i)
+        if self.autoreset and ended:
+            self._reset_some(ended)
         return StepResult(
             obs=torch.from_numpy(self._obs.copy()), reward=torch.from_numpy(reward),
             terminated=torch.from_numpy(terminated), truncated=torch.from_numpy(truncated),
@@ -222,8 +232,7 @@ class VecTaskEnv:
     def restart(self, indices: list[int]) -> torch.Tensor:
         """End the chosen envs' episodes unreported and begin their next ones (the seed
         sequence continues); returns all obs."""
-        for i in indices:
-            self._reset_one(i)
+        self._reset_some(list(indices))
         return torch.from_numpy(self._obs.copy())
 
     def renew(self) -> None:
@@ -231,11 +240,7 @@ class VecTaskEnv:
         reused simulator carries internal state across ``reset(seed)`` (measured on ManiSkill:
         float-level drift against a fresh one), so the engine renews its envs at every
         checkpoint and an uninterrupted run continues exactly as a resumed one does."""
-        if self._make is None:
-            return
-        for i, env in enumerate(self.envs):
-            env.close()
-            self.envs[i] = self._make()
+        self._pool.renew()
 
     def state_dict(self) -> dict:
         """Episode counters and the seeds of the episodes running now, enough to continue the
@@ -248,8 +253,7 @@ class VecTaskEnv:
         self.current_seeds = list(state.get("current_seeds", self.current_seeds))
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
+        self._pool.close()
 
     def __enter__(self):
         return self
@@ -269,7 +273,7 @@ def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
 
 
 def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,
-                 model_split: str = "target") -> VecTaskEnv:
+                 model_split: str = "target", workers: int = 0) -> VecTaskEnv:
     """N parallel envs of ``task`` (CPU simulation), seeded deterministically from ``seed``.
 
     Args:
@@ -279,10 +283,20 @@ def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_su
         terminate_on_success: end episodes at first success (the paper's setting).
         model_split: object variants, for tasks that have them: "target" (held-out objects,
             online refinement), "source" (the demonstrations' objects) or "all".
+        workers: 0 steps the simulators in this process; W > 0 in W worker processes (same
+            results, stepped at the same time).
     """
     if num_envs < 1:
         raise BenchError(f"num_envs must be >= 1, got {num_envs}")
+    if workers < 0:
+        raise BenchError(f"env workers must be >= 0, got {workers}")
     spec = get_task(task) if isinstance(task, str) else task
+    if workers:
+        if get_task(spec.id) is not spec:
+            raise BenchError(f"{spec.id}: env workers build envs from the task registry; this spec is not in it")
+        return VecTaskEnv(spec, WorkerEnvs(partial(make_env, spec.id, terminate_on_success, model_split),
+                                           num_envs, workers), seed)
+
     def make() -> gym.Env:
         return make_env(spec, terminate_on_success, model_split)
 
