@@ -56,8 +56,9 @@ class ActionMemory:
     action gradient rewrites (the critic keeps learning from the executed actions in the replay
     buffer). It grows with the run."""
 
-    def __init__(self, fields: dict[str, int], capacity: int = 4096):
-        self.rows = ReplayBuffer(capacity, fields)
+    def __init__(self, fields: dict[str, int], capacity: int = 4096, device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.rows = ReplayBuffer(capacity, fields, self.device)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -65,13 +66,15 @@ class ActionMemory:
     def add(self, rows: dict[str, torch.Tensor]) -> None:
         n = len(next(iter(rows.values())))
         if len(self.rows) + n > self.rows.capacity:
-            bigger = ReplayBuffer(2 * (len(self.rows) + n), self.rows.fields)
-            bigger.load_state_dict(self.rows.state_dict())
+            bigger = ReplayBuffer(2 * (len(self.rows) + n), self.rows.fields, self.device)
+            for name, t in self.rows.data.items():  # never full, so its rows are in order
+                bigger.data[name][:len(self.rows)] = t[:len(self.rows)]
+            bigger.pos = bigger.size = len(self.rows)
             self.rows = bigger
         self.rows.add(rows)
 
     def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        index = torch.randint(0, len(self.rows), (batch_size,), generator=generator)
+        index = torch.randint(0, len(self.rows), (batch_size,), generator=generator, device=generator.device)
         return index, {name: t[index] for name, t in self.rows.data.items()}
 
     def write(self, index: torch.Tensor, name: str, values: torch.Tensor) -> None:
@@ -81,8 +84,13 @@ class ActionMemory:
         return self.rows.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
-        self.rows = ReplayBuffer(max(state["size"], 1), state["fields"])
+        self.rows = ReplayBuffer(max(state["size"], 1), state["fields"], self.device)
         self.rows.load_state_dict(state)
+
+    def to(self, device: torch.device) -> None:
+        """Move the memory to the learner's device (``engine.device``)."""
+        state, self.device = self.state_dict(), torch.device(device)
+        self.load_state_dict(state)
 
 
 class DIPOAgent(nn.Module):
@@ -126,6 +134,12 @@ class DIPOAgent(nn.Module):
         """min over the twin critics; ``frozen``: gradients reach the action only."""
         net = self.critic_target if target else self.critic
         return net(torch.cat([obs, action], -1), frozen=frozen).min(0).values
+
+    def _apply(self, fn, recurse: bool = True):
+        """``.to(device)`` moves the merged copy's plain model too (not a submodule)."""
+        super()._apply(fn, recurse)
+        self._target_sampler.model._apply(fn, recurse)
+        return self
 
     def update(self, batch: dict[str, torch.Tensor], method, generator: torch.Generator,
                actor: bool = True) -> dict[str, torch.Tensor]:

@@ -34,6 +34,7 @@ run extended to more steps continues as if it had been asked for them from the s
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import math
 import sys
@@ -88,6 +89,11 @@ class EngineConfig:
         precision: ``fp32``, or ``bf16``: the updates under bfloat16 autocast (weights, optimiser
             state and buffer stay fp32). Faster only where the CPU has AMX or on a GPU; it changes
             the numbers, so no profile turns it on (``benchmarks/update_profile.py`` measures it).
+        device: where everything that learns lives: the networks, the replay buffers and the
+            updates (``auto``: CUDA when torch sees it, else the CPU; ``cpu``, ``cuda``, ``cuda:N``).
+            Acting stays on the CPU beside the simulators, with a copy of the networks refreshed
+            after each round of updates (one device-to-host copy per round); on the CPU there is
+            no copy and nothing changes.
         env_workers: 0 steps the simulators in the training process; W > 0 steps the training
             envs (and, separately, the evaluation envs) in W worker processes each, all at once,
             with the same results (``tasks.workers``), for nodes with more cores than runs.
@@ -107,10 +113,12 @@ class EngineConfig:
     threads: int | None = None
     tensorboard: bool = False
     precision: str = "fp32"
+    device: str = "auto"
     env_workers: int = 0
     compile: bool = False
 
     def __post_init__(self):
+        resolve_device(self.device)  # a clear error before any work
         if self.env_workers < 0:
             raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
         if self.precision not in PRECISIONS:
@@ -120,6 +128,21 @@ class EngineConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``engine.device`` as a torch device (``auto``: CUDA when torch sees it)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {name!r}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name}: torch {torch.__version__} sees no CUDA device (use auto or cpu)")
+    return device
 
 
 @dataclass
@@ -179,7 +202,11 @@ class Engine:
             from threadpoolctl import threadpool_limits
 
             self._blas_limits = threadpool_limits(limits=cfg.threads, user_api="blas")
-        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.device = resolve_device(cfg.device)
+        self.generator = torch.Generator().manual_seed(seed + 1)  # replay indices; the updates' noise on the CPU
+        self.update_generator = self.generator  # the updates' noise: on their device
+        if self.device.type == "cuda":
+            self.update_generator = torch.Generator(self.device).manual_seed(seed + 1)
         self.ppo = ppo
         if not method.learns:
             self.agent = None
@@ -191,7 +218,12 @@ class Engine:
             if self.agent is None:
                 self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                                       method.critic_action_dim, actor=method.make_actor(sac))
-        method.agent = self.agent
+        self.acting_agent = self.agent  # what the method acts with: the agent, or its CPU copy
+        if self.agent is not None and self.device.type != "cpu":
+            self.acting_agent = copy.deepcopy(self.agent)
+            self.agent.to(self.device)
+            method.to(self.device)
+        method.agent = self.acting_agent
         self._agent_update = None
         if self.agent is not None and ppo is None:
             self._agent_update = torch.compile(self.agent.update) if cfg.compile else self.agent.update
@@ -205,7 +237,7 @@ class Engine:
             if ppo is not None:
                 fields["episode_end"] = 0  # where GAE's recursion stops
                 capacity = ppo.rollout * train_env.num_envs
-            self.buffer = ReplayBuffer(capacity, fields)
+            self.buffer = ReplayBuffer(capacity, fields, self.device)
         self.offline = None
         if method.learns and (method.offline_ratio > 0 or method.pretrain_updates > 0):
             episodes = method.offline_transitions()
@@ -391,9 +423,9 @@ class Engine:
                 if pretraining:
                     batch = (self.offline.sample(self.sac.batch_size, self.generator)
                              if self.offline is not None else None)
-                    losses = self.method.pretrain_update(self.agent, batch, self.generator)
+                    losses = self.method.pretrain_update(self.agent, batch, self.update_generator)
                 else:
-                    losses = self._agent_update(self._sample(), self.method, self.generator, actor)
+                    losses = self._agent_update(self._sample(), self.method, self.update_generator, actor)
                 for key, value in losses.items():
                     sums[key] = sums[key] + value if key in sums else value
         self._account(sums, updates, start)
@@ -403,13 +435,15 @@ class Engine:
         start = time.perf_counter()
         rows = {key: value[:len(self.buffer)] for key, value in self.buffer.data.items()}
         with self._precision():
-            means, updates = self.agent.update(rows, self.env.num_envs, self.method, self.generator)
+            means, updates = self.agent.update(rows, self.env.num_envs, self.method, self.update_generator)
         self.buffer.pos = self.buffer.size = 0
         self._account({key: value * updates for key, value in means.items()}, updates, start)
 
     def _account(self, sums: dict[str, torch.Tensor], updates: int, start: float) -> None:
-        """Count ``updates`` whose losses summed to ``sums`` (checked finite with one host sync)."""
+        """Count ``updates`` whose losses summed to ``sums`` (checked finite with one host sync),
+        and refresh the acting copy of the networks where they learn on another device."""
         self.count.updates += updates
+        self._refresh_acting_agent()
         if not bool(torch.isfinite(torch.stack([v.float() for v in sums.values()])).all()):
             raise Diverged(f"non-finite loss at env step {self.count.env_steps} (update {self.count.updates}): "
                            + ", ".join(f"{k} {float(v):.3g}" for k, v in sums.items() if k.endswith("loss")))
@@ -417,6 +451,10 @@ class Engine:
         for key, value in sums.items():
             self.window.losses[key] = self.window.losses.get(key, 0.0) + value
         self.seconds["update"] += time.perf_counter() - start
+
+    def _refresh_acting_agent(self) -> None:
+        if self.acting_agent is not self.agent:
+            self.acting_agent.load_state_dict(self.agent.state_dict())
 
     def _sample(self) -> dict[str, torch.Tensor]:
         """One update's batch: online rows, and the method's share of offline rows beside them."""
@@ -446,7 +484,7 @@ class Engine:
             raise ValueError(f"offline transitions lack fields {sorted(missing) or sorted(fields)}")
         fields = {**fields, "mc_return": 0}
         rows = {key: torch.cat([p[key] for p in parts]) for key in fields}
-        buffer = ReplayBuffer(len(rows["reward"]), fields)
+        buffer = ReplayBuffer(len(rows["reward"]), fields, self.device)
         buffer.add(rows)
         return buffer
 
@@ -553,6 +591,7 @@ class Engine:
                 "final_success": evals[-1]["success_once"] if evals else None,
                 "best_success": max(r["success_once"] for r in evals) if evals else None,
                 "wall_time": round(self._wall(), 1), "env_steps_per_s": round(self._sps(), 1),
+                "device": str(self.device),
                 "seconds": {k: round(v, 1) for k, v in self.seconds.items()} | {"base": round(self.base_seconds(), 1)}}
 
     # ---- checkpoints --------------------------------------------------------------------------
@@ -602,6 +641,7 @@ class Engine:
             optimizers = self.agent.optimizers()
             for name, opt_state in state["optimizers"].items():
                 optimizers[name].load_state_dict(opt_state)
+            self._refresh_acting_agent()
         self.method.load_state_dict(state["method"])
         self.generator.set_state(state["rng"]["engine"])
         self.method.generator.set_state(state["rng"]["method"])

@@ -280,6 +280,10 @@ class Method:
         """Seconds spent in base-policy forward passes (the engine's time split)."""
         return 0.0
 
+    def to(self, device: torch.device) -> None:
+        """Move the tensors the update hooks read (demonstrations, say) to the learner's device
+        (``engine.device``; called only when it is not the CPU). Acting keeps the CPU's."""
+
     def state_dict(self) -> dict:
         return {}
 

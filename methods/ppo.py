@@ -152,11 +152,11 @@ class PPOAgent(nn.Module):
                 rows["episode_end"].view(shape), self.gamma, cfg.gae_lambda)
             advantage, returns = advantage.flatten(), returns.flatten()
         weight = method.ppo_weight(rows)
-        sums = {"policy_loss": torch.zeros(()), "value_loss": torch.zeros(()), "entropy": torch.zeros(()),
-                "clip_fraction": torch.zeros(()), "approx_kl": torch.zeros(())}
+        sums = {key: torch.zeros((), device=x.device)
+                for key in ("policy_loss", "value_loss", "entropy", "clip_fraction", "approx_kl")}
         count = 0
         for _ in range(cfg.epochs):
-            order = torch.randperm(n, generator=generator)
+            order = torch.randperm(n, generator=generator, device=generator.device)
             for start in range(0, n, cfg.minibatch):
                 idx = order[start:start + cfg.minibatch]
                 log_prob = self.actor.log_prob(x[idx], rows["actor_out"][idx])

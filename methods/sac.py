@@ -316,7 +316,7 @@ class SACAgent(nn.Module):
         if actor:
             losses = self._actor_update(batch, method, generator, beta)
         else:
-            zero = torch.zeros(())
+            zero = torch.zeros((), device=critic_loss.device)
             losses = dict.fromkeys(("actor_loss", "entropy_loss", "log_prob", "actor_grad_norm"), zero)
 
         with torch.no_grad():
@@ -342,7 +342,7 @@ class SACAgent(nn.Module):
             entropy_loss.backward()
             self.entropy_optim.step()
         else:
-            entropy_loss = torch.zeros(())
+            entropy_loss = torch.zeros((), device=log_prob.device)
 
         return {"actor_loss": actor_loss.detach(), "entropy_loss": entropy_loss.detach(),
                 "log_prob": log_prob.detach().mean(), "actor_grad_norm": actor_grad.detach()}
@@ -361,7 +361,7 @@ class SACAgent(nn.Module):
         q_next = self.q(rows["next_obs"], method.critic_action(next_out, rows, next_state=True), target=True)
         subset = self.cfg.target_subset
         if subset is not None and subset < len(q_next):
-            q_next = q_next[torch.randperm(len(q_next), generator=generator)[:subset]]
+            q_next = q_next[torch.randperm(len(q_next), generator=generator, device=generator.device)[:subset]]
         q_next = q_next.min(0).values
         if entropy_backup:
             q_next = q_next - beta * next_log_prob

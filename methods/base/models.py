@@ -461,7 +461,8 @@ class DiffusionPolicy(BaseModel):
         """The DDPM denoising loss on (B, pred_horizon, A) sequences; noise and diffusion steps
         from ``generator`` (None: torch's global RNG, as base training draws them)."""
         noise = torch.randn(actions.shape, generator=generator, device=actions.device)
-        steps = torch.randint(0, self.config.train_steps, (len(actions),), generator=generator).to(actions.device)
+        steps = torch.randint(0, self.config.train_steps, (len(actions),), generator=generator,
+                              device=actions.device if generator is None else generator.device).to(actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
         return F.mse_loss(self.unet(noisy, steps, obs.flatten(1)), noise)
 

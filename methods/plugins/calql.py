@@ -82,7 +82,7 @@ class CalQL(BaseActorMethod, OfflineMethod):
         with torch.no_grad():
             a_here, logp_here = agent.actor(self.actor_input(rep["obs"], rep, next_state=False), generator)
             a_there, logp_there = agent.actor(self.actor_input(rep["next_obs"], rep, next_state=True), generator)
-        a_rand = torch.rand(size * n, width, generator=generator) * 2 - 1
+        a_rand = torch.rand(size * n, width, generator=generator, device=obs.device) * 2 - 1
         here = rep["obs"]
         # one critic pass for the three sets, all at s (pi(s')'s actions too, as CQL)
         q_rand, q_there, q_here = agent.q(here.repeat(3, 1), torch.cat([a_rand, a_there, a_here])).chunk(3, -1)

@@ -120,6 +120,9 @@ class DIPO(BasePolicyMethod):
         return {"lora_rank": self.cfg.lora_rank, "adapters": len(self.adapters),
                 "trainable_parameters": sum(p.numel() for p in self.agent.trainable)}
 
+    def to(self, device: torch.device) -> None:
+        self.memory.to(device)
+
     def state_dict(self) -> dict:
         return {**super().state_dict(), "memory": self.memory.state_dict(),
                 "eval_generator": self.eval_generator.get_state()}

@@ -86,6 +86,7 @@ class ROT(BaseActorMethod):
         self.trunk_target = None  # the critic trunk's copy the transport reward reads
         self._decisions, self._refreshed_at = 0, None
         self._lambda = torch.zeros(())
+        self._device, self._update_noise = None, self.generator  # the learner's (``to``)
 
     @property
     def pretrain_updates(self) -> int:
@@ -136,8 +137,8 @@ class ROT(BaseActorMethod):
             self.bc_actor = copy.deepcopy(agent.actor).requires_grad_(False)
         obs, x = batch["obs"], self.actor_input(batch["obs"], batch, next_state=False)
         with torch.no_grad():  # ROT's filter: actions sampled from each policy, noise clipped
-            a_bc, _ = self.bc_actor(x, self.generator, clip_noise=True)
-            a_pi, _ = agent.actor(x, self.generator, clip_noise=True)
+            a_bc, _ = self.bc_actor(x, self._update_noise, clip_noise=True)
+            a_pi, _ = agent.actor(x, self._update_noise, clip_noise=True)
             lam = (agent.q(obs, a_bc).min(0).values > agent.q(obs, a_pi).min(0).values).float().mean()
         self._lambda = lam
         return (1 - lam) * default + self.cfg.bc_weight * lam * self._demo_nll(agent, len(obs))
@@ -168,6 +169,13 @@ class ROT(BaseActorMethod):
         return {**super().resolved(), "bc_updates": self.pretrain_updates, "bc_weight": self.cfg.bc_weight,
                 "demos": self.num_demos, "demo_steps": len(self.demo_in), "bc_window": self.demo_act.shape[1]}
 
+    def to(self, device):
+        """The demonstrations the BC term reads, and its filter's noise, on the learner's device."""
+        self._device = device
+        self.demo_in, self.demo_act = self.demo_in.to(device), self.demo_act.to(device)
+        if device.type == "cuda":
+            self._update_noise = torch.Generator(device).manual_seed(int(torch.randint(2**62, (), generator=self.generator)))
+
     def state_dict(self) -> dict:
         return {**super().state_dict(), "bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(),
                 "scale": self.rewarder.scale, "trunk_target": None if self.trunk_target is None else
@@ -177,7 +185,7 @@ class ROT(BaseActorMethod):
         super().load_state_dict(state)
         self.rewarder.scale, self._refreshed_at, self._decisions = state["scale"], state["refreshed_at"], state["decisions"]
         if state["bc_actor"] is not None:
-            self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False)
+            self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False).to(self._device or "cpu")
             self.bc_actor.load_state_dict(state["bc_actor"])
         if state["trunk_target"] is not None:
             self.trunk_target = copy.deepcopy(self.agent.critic_target.trunk).requires_grad_(False)
