@@ -91,18 +91,30 @@ class TaskEnv(gym.Env):
         task: a registry id (or spec).
         terminate_on_success: end episodes at first success (the paper's setting).
         model_split: object variants, for tasks that have them ("target", "source", "all").
+        obs_mode: ``state`` (the task's vector), or ``rgb`` where the suite renders: a dict of
+            ``state`` and ``rgb`` (the frame after the step, uint8 H x W x 3).
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, task: str | TaskSpec, terminate_on_success: bool = True,
-                 model_split: str = "target"):
+                 model_split: str = "target", obs_mode: str = "state"):
         self.task = get_task(task) if isinstance(task, str) else task
         self.horizon = self.task.horizon
         self.terminate_on_success = terminate_on_success
-        self.sim = suite_module(self.task.suite).make_env(self.task, model_split=model_split)
+        self.suite = suite_module(self.task.suite)
+        modes = getattr(self.suite, "OBS_MODES", ("state",))
+        if obs_mode not in modes:
+            raise BenchError(f"{self.task.id}: obs_mode {obs_mode!r} is not available; choose {', '.join(modes)}")
+        self.obs_mode = obs_mode
+        self.sim = self.suite.make_env(self.task, model_split=model_split, obs_mode=obs_mode)
         # Observations are float32 whatever the simulator's dtype (Adroit's is float64).
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), np.float32)
+        state = gym.spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), np.float32)
+        self.observation_space = state
+        if obs_mode == "rgb":
+            size = self.suite.IMAGE_SIZE
+            self.observation_space = gym.spaces.Dict(
+                {"state": state, "rgb": gym.spaces.Box(0, 255, (size, size, 3), np.uint8)})
         self.action_space = self.sim.action_space
         self._t = 0
         self._success_once = False
@@ -115,7 +127,12 @@ class TaskEnv(gym.Env):
             seed = int(self.np_random.integers(2**31))
         obs, info = self.sim.reset(seed=seed, options=options)
         self._t, self._success_once, self._return = 0, False, 0.0
-        return np.array(obs, dtype=np.float32), dict(info)
+        return self._observe(obs), dict(info)
+
+    def _observe(self, obs):
+        # A copy: the simulator may hand out the same buffer at every step.
+        state = np.array(obs, dtype=np.float32)
+        return state if self.obs_mode == "state" else {"state": state, "rgb": self.suite.render(self.sim)}
 
     def step(self, action):
         obs, _, _, _, info = self.sim.step(action)
@@ -130,8 +147,7 @@ class TaskEnv(gym.Env):
         if terminated or truncated:
             info["episode"] = dict(success_once=self._success_once, success_at_end=success,
                                    episode_return=self._return, length=self._t, truncated=truncated)
-        # A copy: the simulator may hand out the same buffer at every step.
-        return np.array(obs, dtype=np.float32), reward, terminated, truncated, info
+        return self._observe(obs), reward, terminated, truncated, info
 
     def close(self) -> None:
         if self.sim is not None:  # closing twice is allowed
@@ -263,13 +279,14 @@ class VecTaskEnv:
 
 
 def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
-             model_split: str = "target") -> gym.Env:
+             model_split: str = "target", obs_mode: str = "state") -> gym.Env:
     """One env of ``task`` with the project's episode contract, exactly as
     ``gym.make(gym_id(task), ...)`` gives it (a ``TaskEnv`` inside gymnasium's standard wrappers)."""
     spec = get_task(task) if isinstance(task, str) else task
     if get_task(spec.id) is not spec:  # a spec the registry does not hold: no gymnasium id
-        return TaskEnv(spec, terminate_on_success, model_split)
-    return gym.make(gym_id(spec), terminate_on_success=terminate_on_success, model_split=model_split)
+        return TaskEnv(spec, terminate_on_success, model_split, obs_mode)
+    return gym.make(gym_id(spec), terminate_on_success=terminate_on_success, model_split=model_split,
+                    obs_mode=obs_mode)
 
 
 def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,

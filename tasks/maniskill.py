@@ -72,7 +72,10 @@ def check_available(spec: TaskSpec) -> tuple[bool, str]:
     return True, ""
 
 
-def make_env(spec: TaskSpec, model_split: str = "target") -> gym.Env:
+OBS_MODES = ("state",)  # ManiSkill's cameras are not wired into bench yet
+
+
+def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state") -> gym.Env:
     """One CPU-sim env: numpy float32 observations of size ``spec.obs_dim``, ``info["success"]``.
 
     Terminations of the simulator are ignored: the caller decides when an episode ends.

@@ -1,0 +1,131 @@
+"""State demonstrations re-rendered as image demonstrations (``obs_mode=rgb``).
+
+A demo that started from a seeded reset of the task's env is replayed there: its seed is found
+by matching its first observation against the resets of a seed range (the Adroit expert demos
+in shared/ were rolled out from seeds 10000 on) and its actions are stepped open-loop. MuJoCo
+is deterministic, but the recorded actions are float32 roundings of the expert's, so a replay
+drifts (Pen: 0.007 by step 92 of 200); the image demo therefore keeps the replayed states beside
+their frames (consistent with each other, and with what the env does with these actions), its
+per-step success, and the largest drift from the record. A replay that drifts past
+``DRIFT_LIMIT`` is not the recorded demo (human demos recorded on another env version, say):
+an error that names the episode and step, never silently other frames; with ``drop_diverging``
+such demos are left out instead, and listed in the file's meta (``dropped``). Of the 25 Pen
+expert demos in shared/, 24 replay within 0.05 (10 of them exactly); one (seed 10010) leaves its
+record at step 23, where the pen's contact amplifies the rounding. The result is cached under the data dir, keyed by a fingerprint of the source's
+observations and actions, the render settings and the simulator's version, as uint8 in a
+compressed ``.npz`` (written to a temporary file and renamed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+from tasks.dataset import DemoDataset, Episode
+from tasks.errors import BenchError
+from tasks.registry import TaskSpec, get_task, suite_module
+
+START_TOLERANCE = 1e-5  # a reset matches a demo's first observation (float32 records)
+DRIFT_LIMIT = 0.05  # max |replayed - recorded| per observation entry along a replay
+
+
+def find_seed(env, first_obs: np.ndarray, seeds: Iterable[int]) -> int | None:
+    """The first seed whose reset gives ``first_obs`` (None if none does)."""
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        if np.abs(obs["state"] - first_obs).max() <= START_TOLERANCE:
+            return int(seed)
+    return None
+
+
+def replay(env, episode: Episode, seed: int, label: str) -> dict[str, np.ndarray]:
+    """The episode's actions replayed from ``seed``: per step its frame (T, H, W, 3) uint8, state
+    and success, and ``drift``, the largest distance from the recorded observations."""
+    obs, _ = env.reset(seed=seed)
+    frames, states, success, drift = [obs["rgb"]], [obs["state"]], [], 0.0
+    for t, action in enumerate(episode.actions):
+        obs, _, _, _, info = env.step(action)
+        success.append(info["success"])
+        if t + 1 == len(episode):
+            break
+        gap = float(np.abs(obs["state"] - episode.observations[t + 1]).max())
+        if gap > DRIFT_LIMIT:
+            raise BenchError(f"{label}: the replay leaves the recorded observations at step {t + 1} "
+                             f"(max difference {gap:.3g} > {DRIFT_LIMIT}); this demo cannot be re-rendered")
+        drift = max(drift, gap)
+        frames.append(obs["rgb"])
+        states.append(obs["state"])
+    return {"images": np.stack(frames), "observations": np.stack(states), "success": np.array(success),
+            "drift": np.float32(drift)}
+
+
+def fingerprint(spec: TaskSpec, dataset: DemoDataset) -> str:
+    suite = suite_module(spec.suite)
+    digest = hashlib.sha256(json.dumps({"task": spec.id, "size": suite.IMAGE_SIZE, "camera": suite.CAMERA,
+                                        "rendering": suite.CHEAP_RENDERING, "mujoco": version("mujoco")},
+                                       sort_keys=True).encode())
+    for episode in dataset.episodes:
+        digest.update(np.ascontiguousarray(episode.observations).tobytes())
+        digest.update(np.ascontiguousarray(episode.actions).tobytes())
+    return digest.hexdigest()[:12]
+
+
+def image_demos(task: str | TaskSpec, dataset: DemoDataset, seeds: Iterable[int], cache: Path,
+                drop_diverging: bool = False) -> Path:
+    """The image version of ``dataset`` (cached at ``cache/<task>/<fingerprint>.npz``); keys as
+    the state files' plus ``images`` (N, H, W, 3) uint8, ``seeds`` and ``drift``."""
+    from tasks.envs import make_env
+
+    spec = get_task(task) if isinstance(task, str) else task
+    path = Path(cache) / spec.id / f"{fingerprint(spec, dataset)}{'-kept' if drop_diverging else ''}.npz"
+    if path.is_file():
+        return path
+    seeds = list(seeds)
+    env = make_env(spec, terminate_on_success=False, obs_mode="rgb")
+    try:
+        replays, found, episodes, dropped = [], [], [], []
+        for k, episode in enumerate(dataset.episodes):
+            seed = episode.seed if episode.seed is not None else find_seed(env, episode.observations[0], seeds)
+            if seed is None:
+                raise BenchError(f"demo {k}: no reset among seeds {seeds[0]}..{seeds[-1]} gives its first "
+                                 "observation; it was not recorded from a seeded reset of this env")
+            try:
+                replays.append(replay(env, episode, seed, f"demo {k} (seed {seed})"))
+            except BenchError as error:
+                if not drop_diverging:
+                    raise
+                dropped.append({"demo": k, "seed": seed, "why": str(error)})
+                continue
+            found.append(seed)
+            episodes.append(episode)
+    finally:
+        env.close()
+    if not replays:
+        raise BenchError(f"none of the {len(dataset.episodes)} demos replays: {dropped[0]['why']}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    drift = [float(r["drift"]) for r in replays]
+    np.savez_compressed(
+        temporary, **{key: np.concatenate([r[key] for r in replays]) for key in ("images", "observations", "success")},
+        actions=np.concatenate([e.actions for e in episodes]),
+        rewards=np.concatenate([r["success"] for r in replays]).astype(np.float32),
+        episode_lengths=np.array([len(e) for e in episodes]), seeds=np.array(found), drift=np.array(drift),
+        meta=json.dumps({**dataset.meta, "obs_mode": "rgb", "rendered_from": dataset.meta.get("source"),
+                         "dropped": dropped, "max_drift": max(drift), "replayed_success": float(np.mean([r["success"].any() for r in replays]))}))
+    os.replace(temporary, path)
+    return path
+
+
+def load_images(path: Path) -> tuple[DemoDataset, list[np.ndarray]]:
+    """An image demo file: its state dataset and each episode's frames."""
+    dataset = DemoDataset.load(path)
+    with np.load(path, allow_pickle=False) as data:
+        images = data["images"]
+    starts = np.cumsum([0] + [len(e) for e in dataset.episodes])
+    return dataset, [images[a:b] for a, b in zip(starts[:-1], starts[1:])]

@@ -1,0 +1,92 @@
+"""Image observations (``obs_mode=rgb``) on Adroit, and state demos re-rendered as image demos:
+shapes and dtypes, gymnasium's checker, the same seed giving the same frames, the state part
+unchanged, and a replay that leaves its record refused with the episode and step named."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from tasks.dataset import DemoDataset
+from tasks.envs import make_env
+from tasks.errors import BenchError
+from tasks.image_demos import image_demos, load_images
+
+
+def test_adroit_rgb_observations_are_uint8_frames_beside_the_unchanged_state():
+    env, plain = make_env("adroit/Pen", obs_mode="rgb"), make_env("adroit/Pen")
+    obs, _ = env.reset(seed=3)
+    assert set(obs) == {"state", "rgb"} and obs["rgb"].shape == (128, 128, 3) and obs["rgb"].dtype == np.uint8
+    assert np.array_equal(obs["state"], plain.reset(seed=3)[0])
+    assert obs["rgb"].std() > 10, "a rendered scene, not a blank frame"
+    action = np.full(24, 0.3, np.float32)
+    after, *_ = env.step(action)
+    assert np.array_equal(after["state"], plain.step(action)[0]) and not np.array_equal(after["rgb"], obs["rgb"])
+    again, _ = env.reset(seed=3)
+    other, _ = env.reset(seed=4)
+    assert np.array_equal(again["rgb"], obs["rgb"]) and not np.array_equal(other["rgb"], obs["rgb"])
+    env.close()
+    plain.close()
+    check_env(make_env("adroit/Pen", obs_mode="rgb").unwrapped, skip_render_check=True)
+
+
+def test_a_mode_a_suite_lacks_is_refused_in_one_line():
+    with pytest.raises(BenchError, match=r"^maniskill/StackCube: obs_mode 'rgb' is not available; choose state$"):
+        make_env("maniskill/StackCube", obs_mode="rgb")
+    with pytest.raises(BenchError, match="choose state, rgb"):
+        make_env("adroit/Pen", obs_mode="depth")
+
+
+def _record(path, seeds, steps=12):
+    """Two short Pen episodes from seeded resets, random actions, saved as a state demo file."""
+    env, rng = make_env("adroit/Pen", terminate_on_success=False), np.random.default_rng(0)
+    obs, act, lengths = [], [], []
+    for seed in seeds:
+        o, _ = env.reset(seed=seed)
+        for _ in range(steps):
+            a = rng.uniform(-1, 1, 24).astype(np.float32)
+            obs.append(o)
+            act.append(a)
+            o, *_ = env.step(a)
+        lengths.append(steps)
+    np.savez(path, observations=np.array(obs), actions=np.array(act), episode_lengths=np.array(lengths),
+             meta=json.dumps({"source": "test"}))
+    return DemoDataset.load(path)
+
+
+def test_state_demos_rerender_to_the_frames_of_their_replay_and_are_cached(tmp_path):
+    dataset = _record(tmp_path / "pen.npz", seeds=(10, 12))
+    path = image_demos("adroit/Pen", dataset, seeds=range(5, 20), cache=tmp_path / "cache")
+    loaded, frames = load_images(path)
+    with np.load(path) as data:
+        assert data["seeds"].tolist() == [10, 12] and data["images"].dtype == np.uint8
+    assert [f.shape for f in frames] == [(12, 128, 128, 3)] * 2
+    env = make_env("adroit/Pen", terminate_on_success=False, obs_mode="rgb")
+    first, _ = env.reset(seed=12)
+    assert np.array_equal(frames[1][0], first["rgb"])
+    for t in range(3):
+        obs, *_ = env.step(dataset.episodes[1].actions[t])
+        assert np.array_equal(frames[1][t + 1], obs["rgb"])
+    assert np.abs(loaded.episodes[0].observations - dataset.episodes[0].observations).max() < 1e-4  # a short replay
+    stamp = os.stat(path).st_mtime_ns
+    assert image_demos("adroit/Pen", dataset, seeds=range(5, 20), cache=tmp_path / "cache") == path
+    assert os.stat(path).st_mtime_ns == stamp, "cached: not rendered again"
+    assert not list((tmp_path / "cache").rglob("*.tmp.npz"))
+
+
+def test_a_demo_whose_replay_leaves_its_record_or_has_no_seed_is_an_error(tmp_path):
+    dataset = _record(tmp_path / "pen.npz", seeds=(10, 11))
+    dataset.episodes[1].actions[5:] = -dataset.episodes[1].actions[5:]  # the record no longer follows from them
+    with pytest.raises(BenchError, match=r"demo 1 \(seed 11\): the replay leaves the recorded observations at step \d"):
+        image_demos("adroit/Pen", dataset, seeds=range(5, 20), cache=tmp_path / "cache")
+    with pytest.raises(BenchError, match=r"demo 0: no reset among seeds 0..2 gives its first observation"):
+        image_demos("adroit/Pen", dataset, seeds=range(0, 3), cache=tmp_path / "cache")
+    assert not list((tmp_path / "cache").rglob("*.npz"))
+    kept = image_demos("adroit/Pen", dataset, seeds=range(5, 20), cache=tmp_path / "cache", drop_diverging=True)
+    with np.load(kept) as data:
+        meta = json.loads(str(data["meta"]))
+        assert data["seeds"].tolist() == [10] and [d["demo"] for d in meta["dropped"]] == [1]
