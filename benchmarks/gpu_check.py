@@ -26,7 +26,6 @@ import tempfile
 from pathlib import Path
 
 import torch
-
 from hardware import cpu_isa
 
 TOLERANCE = 0.25  # relative, on each first-row loss mean (hundreds of updates each)
