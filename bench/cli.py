@@ -77,9 +77,18 @@ def _list_methods(args) -> int:
 def cmd_demos(args) -> int:
     from tasks.demos import obtain
 
+    seeds = _seed_range(args.replay_seeds)  # before any work
+    if args.obs_mode != "state":
+        from tasks.registry import get_task, suite_module
+
+        modes = getattr(suite_module(get_task(args.task).suite), "OBS_MODES", ("state",))
+        if args.obs_mode not in modes:
+            raise BenchError(f"{args.task}: --obs-mode {args.obs_mode} is not available; choose {', '.join(modes)}")
     result = obtain(args.task, num=args.num, from_path=args.from_path, minari_id=args.minari,
                     out=args.out, workers=args.workers, seed=args.seed, force=args.force)
     summary = {"task": args.task, **result.summary()}
+    if args.obs_mode == "rgb":
+        return _image_demos(args, result, seeds, summary)
     if args.json:
         _emit_json(summary)
         return 0
@@ -90,6 +99,44 @@ def cmd_demos(args) -> int:
         print(f"generated from {summary['attempts']} attempts, {summary['failed']} failed, "
               f"in {summary['seconds']:.1f} s")
     print(f"dataset: {summary['path']}" + (" (cached)" if result.cached else ""))
+    return 0
+
+
+def _seed_range(text: str) -> range:
+    try:
+        first, last = (int(part) for part in text.split(":"))
+    except ValueError:
+        raise BenchError(f"--replay-seeds expects A:B (integers, A < B), got {text!r}") from None
+    if not 0 <= first < last:
+        raise BenchError(f"--replay-seeds expects A:B with 0 <= A < B, got {text!r}")
+    return range(first, last)
+
+
+def _image_demos(args, result, seeds: range, summary: dict) -> int:
+    """``bench demos --obs-mode rgb``: the state demos re-rendered (``tasks.image_demos``)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from tasks.demos import data_dir
+    from tasks.image_demos import image_demos
+
+    cache = Path(args.out) / "image_demos" if args.out else data_dir() / "image_demos"
+    path = image_demos(args.task, result.dataset, seeds, cache, drop_diverging=args.drop_diverging)
+    with np.load(path, allow_pickle=False) as data:
+        meta, frames = json.loads(str(data["meta"])), data["images"].shape
+    summary = {**summary, "path": str(path), "obs_mode": "rgb", "frames": frames[0], "image_shape": list(frames[1:]),
+               "kept": len(result.dataset.episodes) - len(meta["dropped"]), "dropped": meta["dropped"],
+               "max_drift": meta["max_drift"], "replayed_success": meta["replayed_success"]}
+    if args.json:
+        _emit_json(summary)
+        return 0
+    print(f"{summary['kept']} of {len(result.dataset.episodes)} demos re-rendered ({frames[0]} frames of "
+          f"{'x'.join(map(str, frames[1:]))}), largest drift from the record {meta['max_drift']:.3g}, "
+          f"replayed success {meta['replayed_success']:.0%}")
+    for dropped in meta["dropped"]:
+        print(f"dropped: {dropped['why']}")
+    print(f"dataset: {path}")
     return 0
 
 
@@ -451,6 +498,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_path", default=None, help="load a local .npz/.h5/.hdf5 file")
     p.add_argument("--minari", default=None, help="load a Minari dataset id, e.g. D4RL/door/human-v2")
     p.add_argument("--force", action="store_true", help="regenerate even if cached")
+    p.add_argument("--obs-mode", default="state", choices=["state", "rgb"],
+                   help="rgb: re-render the demos as images by replaying them (Adroit)")
+    p.add_argument("--replay-seeds", default="0:20000", metavar="A:B",
+                   help="with --obs-mode rgb: the resets searched for each demo's first observation")
+    p.add_argument("--drop-diverging", action="store_true",
+                   help="with --obs-mode rgb: leave out demos whose replay leaves their record (listed)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_demos)
 

@@ -11,9 +11,10 @@ per-step success, and the largest drift from the record. A replay that drifts pa
 an error that names the episode and step, never silently other frames; with ``drop_diverging``
 such demos are left out instead, and listed in the file's meta (``dropped``). Of the 25 Pen
 expert demos in shared/, 24 replay within 0.05 (10 of them exactly); one (seed 10010) leaves its
-record at step 23, where the pen's contact amplifies the rounding. The result is cached under the data dir, keyed by a fingerprint of the source's
-observations and actions, the render settings and the simulator's version, as uint8 in a
-compressed ``.npz`` (written to a temporary file and renamed).
+record at step 24, where the pen's contact amplifies the rounding. The result is cached under
+the data dir, keyed by a fingerprint of the source's observations and actions, the render
+settings and the simulator's version, as uint8 in a compressed ``.npz`` (written to a temporary
+file and renamed). ``bench demos TASK --from FILE --obs-mode rgb`` is the command.
 """
 
 from __future__ import annotations
@@ -35,13 +36,21 @@ START_TOLERANCE = 1e-5  # a reset matches a demo's first observation (float32 re
 DRIFT_LIMIT = 0.05  # max |replayed - recorded| per observation entry along a replay
 
 
-def find_seed(env, first_obs: np.ndarray, seeds: Iterable[int]) -> int | None:
+def reset_table(spec: TaskSpec, seeds: list[int]) -> np.ndarray:
+    """(len(seeds), obs_dim): each seed's first observation (a state env: no rendering)."""
+    from tasks.envs import make_env
+
+    env = make_env(spec, terminate_on_success=False)
+    try:
+        return np.stack([env.reset(seed=int(seed))[0] for seed in seeds])
+    finally:
+        env.close()
+
+
+def find_seed(table: np.ndarray, seeds: list[int], first_obs: np.ndarray) -> int | None:
     """The first seed whose reset gives ``first_obs`` (None if none does)."""
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        if np.abs(obs["state"] - first_obs).max() <= START_TOLERANCE:
-            return int(seed)
-    return None
+    hits = np.flatnonzero(np.abs(table - first_obs).max(1) <= START_TOLERANCE)
+    return int(seeds[hits[0]]) if len(hits) else None
 
 
 def replay(env, episode: Episode, seed: int, label: str) -> dict[str, np.ndarray]:
@@ -86,15 +95,20 @@ def image_demos(task: str | TaskSpec, dataset: DemoDataset, seeds: Iterable[int]
     path = Path(cache) / spec.id / f"{fingerprint(spec, dataset)}{'-kept' if drop_diverging else ''}.npz"
     if path.is_file():
         return path
-    seeds = list(seeds)
+    seeds = [int(s) for s in seeds]
+    unseeded = any(e.seed is None for e in dataset.episodes)
+    table = reset_table(spec, seeds) if unseeded and seeds else None
     env = make_env(spec, terminate_on_success=False, obs_mode="rgb")
     try:
         replays, found, episodes, dropped = [], [], [], []
         for k, episode in enumerate(dataset.episodes):
-            seed = episode.seed if episode.seed is not None else find_seed(env, episode.observations[0], seeds)
+            seed = episode.seed
             if seed is None:
-                raise BenchError(f"demo {k}: no reset among seeds {seeds[0]}..{seeds[-1]} gives its first "
-                                 "observation; it was not recorded from a seeded reset of this env")
+                seed = find_seed(table, seeds, episode.observations[0]) if table is not None else None
+            if seed is None:
+                span = f"seeds {seeds[0]}..{seeds[-1]}" if seeds else "no seeds"
+                raise BenchError(f"demo {k}: no reset among {span} gives its first observation; it was not "
+                                 "recorded from a seeded reset of this env (or choose the seeds: --replay-seeds A:B)")
             try:
                 replays.append(replay(env, episode, seed, f"demo {k} (seed {seed})"))
             except BenchError as error:

@@ -90,3 +90,25 @@ def test_a_demo_whose_replay_leaves_its_record_or_has_no_seed_is_an_error(tmp_pa
     with np.load(kept) as data:
         meta = json.loads(str(data["meta"]))
         assert data["seeds"].tolist() == [10] and [d["demo"] for d in meta["dropped"]] == [1]
+
+
+def test_bench_demos_renders_image_demos_and_refuses_bad_input_first(tmp_path):
+    import subprocess
+    import sys
+
+    _record(tmp_path / "pen.npz", seeds=(3, 4), steps=6)
+    def run(*extra, out="out"):
+        return subprocess.run([sys.executable, "-m", "bench.cli", "demos", "adroit/Pen", "--from", str(tmp_path / "pen.npz"),
+                               "--out", str(tmp_path / out), *extra], capture_output=True, text=True)
+
+    done = run("--obs-mode", "rgb", "--replay-seeds", "0:10", "--json")
+    assert done.returncode == 0, done.stderr[-1500:]
+    summary = json.loads(done.stdout)
+    assert summary["frames"] == 12 and summary["image_shape"] == [128, 128, 3] and summary["kept"] == 2
+    assert summary["max_drift"] < 1e-4 and summary["path"].startswith(str(tmp_path / "out" / "image_demos"))
+    bad = run("--obs-mode", "rgb", "--replay-seeds", "7")
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines() == [
+        "bench: error: --replay-seeds expects A:B (integers, A < B), got '7'"]
+    missed = run("--obs-mode", "rgb", "--replay-seeds", "100:110", out="elsewhere")  # not the cached file
+    assert missed.returncode != 0 and "demo 0: no reset among seeds 100..109" in missed.stderr
+    assert "Traceback" not in missed.stderr
