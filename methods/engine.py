@@ -410,7 +410,7 @@ class Engine:
     def _precision(self):
         """The updates' autocast context (``engine.precision``); fp32 adds none."""
         if self.cfg.precision == "bf16":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _update_round(self, updates: int | None = None, pretraining: bool = False) -> None:
@@ -608,7 +608,9 @@ class Engine:
             "optimizers": {n: o.state_dict() for n, o in agent.optimizers().items()} if agent else None,
             "method": self.method.state_dict(),
             "rng": {"engine": self.generator.get_state(), "method": self.method.generator.get_state(),
-                    "torch": torch.get_rng_state()},
+                    "torch": torch.get_rng_state(),
+                    **({"update": self.update_generator.get_state()} if self.update_generator is not self.generator
+                       else {})},
             "env": self.env.state_dict(), "obs": self.obs,
             "buffer": self.buffer.state_dict() if self.buffer is not None and self.cfg.save_buffer else None,
             "eval_rows": self.eval_rows, "train_rows": self.train_rows,
@@ -646,6 +648,8 @@ class Engine:
         self.generator.set_state(state["rng"]["engine"])
         self.method.generator.set_state(state["rng"]["method"])
         torch.set_rng_state(state["rng"]["torch"])
+        if self.update_generator is not self.generator and "update" in state["rng"]:
+            self.update_generator.set_state(state["rng"]["update"])
         self.env.load_state_dict(state["env"])
         if state["buffer"] is not None:
             self.buffer.load_state_dict(state["buffer"])

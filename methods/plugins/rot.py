@@ -178,12 +178,15 @@ class ROT(BaseActorMethod):
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(),
+                "update_noise": None if self._update_noise is self.generator else self._update_noise.get_state(),
                 "scale": self.rewarder.scale, "trunk_target": None if self.trunk_target is None else
                 self.trunk_target.state_dict(), "refreshed_at": self._refreshed_at, "decisions": self._decisions}
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.rewarder.scale, self._refreshed_at, self._decisions = state["scale"], state["refreshed_at"], state["decisions"]
+        if state.get("update_noise") is not None and self._update_noise is not self.generator:
+            self._update_noise.set_state(state["update_noise"])
         if state["bc_actor"] is not None:
             self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False).to(self._device or "cpu")
             self.bc_actor.load_state_dict(state["bc_actor"])
