@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up a fresh Debian/Ubuntu machine for bench: system packages (Vulkan driver for
-# ManiSkill3 on CPU), a virtualenv in .venv, torch (the CPU build when one is on disk) and
-# the project with its dev tools. Safe to run again.
+# ManiSkill3 on CPU, EGL for MuJoCo's offscreen frames), a virtualenv in .venv, torch (the
+# CPU build when one is on disk) and the project with its dev tools. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -12,7 +12,8 @@ if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
 
 install_system_packages() {
   command -v apt-get >/dev/null || { echo "install.sh: no apt-get; install a Vulkan driver (Mesa >= 23 lavapipe) by hand" >&2; return; }
-  local pkgs="mesa-vulkan-drivers libvulkan1 vulkan-tools"
+  # Vulkan for ManiSkill3; EGL and OpenGL (Mesa's software driver) for MuJoCo's offscreen frames (obs_mode=rgb)
+  local pkgs="mesa-vulkan-drivers libvulkan1 vulkan-tools libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
   local target=""
   if [ -f /etc/debian_version ] && grep -q '^12' /etc/debian_version; then
     # Debian 12's Mesa 22.3 lacks what SAPIEN needs; Mesa 25 is in bookworm-backports.
