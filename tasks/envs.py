@@ -168,15 +168,20 @@ class VecTaskEnv:
             (``tasks.workers.WorkerEnvs``).
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
         make: builds one more such env (``renew`` rebuilds the simulators with it).
+        encoder: for image observations: (states (k, D), frames (k, H, W, 3) uint8) -> (k, out_dim)
+            float32, with an ``out_dim`` attribute (a base's frozen image encoder, say); the envs'
+            observations are then its output, so everything downstream sees flat vectors, and a
+            replay buffer stores embeddings, not images, as the paper's authors do.
     """
 
     def __init__(self, spec: TaskSpec, envs: list[gym.Env] | WorkerEnvs, seed: int,
-                 make: Callable[[], gym.Env] | None = None):
+                 make: Callable[[], gym.Env] | None = None, encoder: Callable | None = None):
         self.spec = spec
         self._pool = LocalEnvs(make, envs) if isinstance(envs, list) else envs
         self.seed = seed
         self.num_envs = len(self._pool)
-        self.obs_dim = spec.obs_dim
+        self.encoder = encoder
+        self.obs_dim = spec.obs_dim if encoder is None else int(encoder.out_dim)
         self.act_dim = spec.act_dim
         self.horizon = spec.horizon
         self.autoreset = True  # off for evaluation, which resets envs with its own seeds
@@ -198,13 +203,25 @@ class VecTaskEnv:
             for i in indices:
                 seeds.append(episode_seed(self.seed, i, self.episode_counts[i]))
                 self.episode_counts[i] += 1
-        for i, obs in zip(indices, self._pool.reset(indices, seeds), strict=True):
-            if obs.shape != (self.obs_dim,):
-                raise BenchError(f"{self.spec.id}: env returned obs of shape {obs.shape}, "
-                                 f"the registry says ({self.obs_dim},)")
-            self._obs[i] = obs
+        if indices:
+            self._obs[indices] = self._flat(self._pool.reset(indices, seeds))
         for i, seed in zip(indices, seeds, strict=True):
             self.current_seeds[i] = int(seed)
+
+    def _flat(self, observations: list) -> np.ndarray:
+        """(k, obs_dim) float32 from the simulators' observations (vectors, or encoded images)."""
+        if self.encoder is None:
+            rows = np.stack(observations)
+            if rows.shape[1:] != (self.obs_dim,):
+                raise BenchError(f"{self.spec.id}: env returned obs of shape {rows.shape[1:]}, "
+                                 f"the registry says ({self.obs_dim},)")
+            return rows
+        rows = np.asarray(self.encoder(np.stack([o["state"] for o in observations]),
+                                       np.stack([o["rgb"] for o in observations])), dtype=np.float32)
+        if rows.shape != (len(observations), self.obs_dim):
+            raise BenchError(f"the observation encoder returned {rows.shape}, expected ({len(observations)}, "
+                             f"{self.obs_dim})")
+        return rows
 
     def reset(self) -> torch.Tensor:
         """Start a new episode in every env (seeds continue the deterministic sequence)."""
@@ -229,10 +246,11 @@ class VecTaskEnv:
         final_obs = self._obs.copy()
         episodes, ended = [], []
         stepping = [i for i in range(n) if active is None or active[i]]
-        for i, (obs, reward[i], terminated[i], truncated[i], info) in zip(
-                stepping, self._pool.step(stepping, actions), strict=True):
+        results = self._pool.step(stepping, actions) if stepping else []
+        if stepping:
+            final_obs[stepping] = self._obs[stepping] = self._flat([r[0] for r in results])
+        for i, (_, reward[i], terminated[i], truncated[i], info) in zip(stepping, results, strict=True):
             success[i] = info["success"]
-            final_obs[i] = self._obs[i] = obs
             if terminated[i] or truncated[i]:
                 episodes.append(EpisodeResult(env_index=i, seed=self.current_seeds[i], **info["episode"]))
                 ended.append(i)
@@ -290,7 +308,8 @@ def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
 
 
 def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,
-                 model_split: str = "target", workers: int = 0) -> VecTaskEnv:
+                 model_split: str = "target", workers: int = 0, obs_mode: str = "state",
+                 encoder: Callable | None = None) -> VecTaskEnv:
     """N parallel envs of ``task`` (CPU simulation), seeded deterministically from ``seed``.
 
     Args:
@@ -302,19 +321,24 @@ def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_su
             online refinement), "source" (the demonstrations' objects) or "all".
         workers: 0 steps the simulators in this process; W > 0 in W worker processes (same
             results, stepped at the same time).
+        obs_mode / encoder: image observations (``TaskEnv``'s ``obs_mode``) turned into flat ones by
+            ``encoder`` (``VecTaskEnv``), which ``rgb`` needs.
     """
     if num_envs < 1:
         raise BenchError(f"num_envs must be >= 1, got {num_envs}")
+    if (obs_mode == "state") != (encoder is None):
+        raise BenchError(f"obs_mode {obs_mode!r} with{'out' if encoder is None else ''} an encoder: image "
+                         "observations reach the engine only as an encoder's vectors, state ones as they are")
     if workers < 0:
         raise BenchError(f"env workers must be >= 0, got {workers}")
     spec = get_task(task) if isinstance(task, str) else task
     if workers:
         if get_task(spec.id) is not spec:
             raise BenchError(f"{spec.id}: env workers build envs from the task registry; this spec is not in it")
-        return VecTaskEnv(spec, WorkerEnvs(partial(make_env, spec.id, terminate_on_success, model_split),
-                                           num_envs, workers), seed)
+        return VecTaskEnv(spec, WorkerEnvs(partial(make_env, spec.id, terminate_on_success, model_split, obs_mode),
+                                           num_envs, workers), seed, encoder=encoder)
 
     def make() -> gym.Env:
-        return make_env(spec, terminate_on_success, model_split)
+        return make_env(spec, terminate_on_success, model_split, obs_mode)
 
-    return VecTaskEnv(spec, [make() for _ in range(num_envs)], seed, make)
+    return VecTaskEnv(spec, [make() for _ in range(num_envs)], seed, make, encoder)

@@ -9,6 +9,7 @@ import os
 
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 from tasks.dataset import DemoDataset
@@ -112,3 +113,34 @@ def test_bench_demos_renders_image_demos_and_refuses_bad_input_first(tmp_path):
     missed = run("--obs-mode", "rgb", "--replay-seeds", "100:110", out="elsewhere")  # not the cached file
     assert missed.returncode != 0 and "demo 0: no reset among seeds 100..109" in missed.stderr
     assert "Traceback" not in missed.stderr
+
+
+class _MeanColour:
+    """A stand-in for a base's frozen image encoder: the state and the frame's mean colour."""
+
+    out_dim = 45 + 3
+
+    def __call__(self, states, frames):
+        return np.concatenate([states, frames.mean((1, 2)) / 255.0], 1)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_vec_envs_hand_the_engine_encoded_images_as_flat_observations(workers):
+    from tasks.envs import make_vec_env
+
+    encoder = _MeanColour()
+    with make_vec_env("adroit/Pen", 2, seed=1, obs_mode="rgb", encoder=encoder, workers=workers) as env:
+        assert env.obs_dim == 48
+        obs = env.reset()
+        single = make_env("adroit/Pen", obs_mode="rgb")
+        first, _ = single.reset(seed=env.current_seeds[1])
+        assert obs.shape == (2, 48) and obs.dtype == torch.float32
+        assert np.allclose(obs[1].numpy(), encoder(first["state"][None], first["rgb"][None])[0])
+        action = np.full((2, 24), 0.2, np.float32)
+        step = env.step(action)
+        after, *_ = single.step(action[1])
+        assert np.allclose(step.obs[1].numpy(), encoder(after["state"][None], after["rgb"][None])[0])
+        assert torch.equal(step.final_obs, step.obs)  # nothing ended
+        single.close()
+    with pytest.raises(BenchError, match="image observations reach the engine only as an encoder's vectors"):
+        make_vec_env("adroit/Pen", 1, seed=0, obs_mode="rgb")
