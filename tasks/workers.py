@@ -165,7 +165,8 @@ class WorkerEnvs:
             try:
                 if self._procs[w].is_alive():
                     conn.send(("close", None))
-                    conn.poll(10) and conn.recv()
+                    if conn.poll(10):  # its envs closed
+                        conn.recv()
             except (OSError, EOFError, BrokenPipeError):
                 pass
             conn.close()
