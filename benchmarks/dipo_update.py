@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import platform
 import time
 
 import torch
@@ -59,11 +58,9 @@ def main() -> None:
             start = time.perf_counter()
             agent.update(batch, method, g)
             seconds[kind].append(time.perf_counter() - start)
-    cpu = platform.processor() or "?"
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    from bench.training import cpu_model
+
+    cpu = cpu_model()
     for kind, values in seconds.items():
         print(f"{kind}: {sum(values[1:]) / args.reps:.2f} s per update (batch 256, {args.threads} thread(s), {cpu})")
 

@@ -19,7 +19,6 @@ says so and exits 2.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import tempfile
@@ -41,8 +40,9 @@ def _run(task: str, base: str, device: str, steps: int, extra: list[str], base_c
 
 
 def _first_losses(run: Path) -> dict[str, float]:
-    with open(run / "train.csv") as f:
-        rows = list(csv.DictReader(f))
+    from bench.rundir import TRAIN, read_csv_rows
+
+    rows = read_csv_rows(run / TRAIN, ("env_step", "key", "value"))
     first = min(int(r["env_step"]) for r in rows)
     return {r["key"]: float(r["value"]) for r in rows if int(r["env_step"]) == first and r["key"].endswith("_loss")}
 

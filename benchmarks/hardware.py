@@ -12,7 +12,6 @@ own rate for exactly these shapes. ``cpu_isa`` says which vector units the CPU h
 
 from __future__ import annotations
 
-import platform
 import time
 from collections import Counter
 from pathlib import Path
@@ -26,19 +25,17 @@ GEMMS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten
 
 def cpu_isa() -> dict:
     """CPU model, the vector extensions that matter for fp32/bf16 matmuls, torch's dispatch level."""
+    from bench.training import cpu_model
+
     flags: set[str] = set()
-    model = platform.processor() or "unknown"
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
+        flags = next((set(line.split(":", 1)[1].split()) for line in Path("/proc/cpuinfo").read_text().splitlines()
+                      if line.startswith("flags")), set())
     except OSError:
         pass
     isa = [name for name, flag in (("AVX2", "avx2"), ("AVX-512", "avx512f"), ("AVX512-BF16", "avx512_bf16"),
                                    ("AMX", "amx_bf16")) if flag in flags]
-    return {"cpu": model, "isa": isa, "torch_capability": torch.backends.cpu.get_cpu_capability(),
+    return {"cpu": cpu_model(), "isa": isa, "torch_capability": torch.backends.cpu.get_cpu_capability(),
             "threads": torch.get_num_threads()}
 
 

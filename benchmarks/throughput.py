@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from hardware import cpu_isa, record_gemms, time_gemms
+from update_profile import build
 
 NETS = dict(hidden="[256,256,256]", batch=1024, training_freq=64, utd=0.25)
 
@@ -87,9 +88,6 @@ def sb3(task: str, warm: int, steps: int, threads: int) -> dict:
 def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str | None) -> dict:
     """Each piece alone: env step (4 envs), one base call per decision, 0.25 updates per env step."""
     from bench.training import load_base
-    from methods.method import MethodContext, get_method
-    from methods.replay import ReplayBuffer
-    from methods.sac import SACAgent, SACConfig
     from tasks.envs import make_vec_env
     from tasks.registry import get_task
 
@@ -116,16 +114,9 @@ def limit(task: str, base: str, threads: int, base_ckpt: str | None, demos: str 
     base_s = (time.perf_counter() - start) / (4 * 50)
     env.close()
 
-    cls = get_method("policy_decorator")
-    method = cls(cls.Config(), MethodContext(spec, 4, 1, make_base, base, chunk, 0, torch.Generator()))
-    cfg = SACConfig(batch_size=NETS["batch"])
-    agent = SACAgent(cfg, method.actor_in_dim, method.actor_out_dim, spec.obs_dim, method.critic_action_dim)
-    method.agent = agent
-    fields = {"obs": spec.obs_dim, "next_obs": spec.obs_dim, "actor_out": method.actor_out_dim, "reward": 0,
-              "terminated": 0, **method.extra_fields()}
-    buffer = ReplayBuffer(4096, fields)
-    buffer.add({k: torch.randn(4096, w) if w else -torch.ones(4096) for k, w in fields.items()})
-    g = torch.Generator().manual_seed(0)
+    agent, method, buffer, g = build(task, NETS["batch"], method_name="policy_decorator", make_base=make_base,
+                                     base_arch=base, chunk=chunk)
+    cfg = agent.cfg
     for _ in range(3):
         agent.update(buffer.sample(cfg.batch_size, g), method, g)
     start, n = time.perf_counter(), 20
@@ -181,11 +172,10 @@ def main() -> None:
     parser.add_argument("--method", default="policy_decorator")
     parser.add_argument("--set", action="append", default=[], help="extra overrides for --method")
     args = parser.parse_args()
-    from bench.training import cpu_model
-
     torch.set_num_threads(args.threads)
+    machine = cpu_isa()
     result = {"task": args.task, "base": args.base, "threads": args.threads, "method": args.method,
-              "cpu": cpu_model(), "machine": cpu_isa(), **NETS}
+              "cpu": machine["cpu"], "machine": machine, **NETS}
     print("cpu:", result["cpu"], result["machine"]["isa"], flush=True)
     if args.method != "policy_decorator":
         result["ours"] = ours(args.task, args.base, args.warm, args.steps, args.threads, args.base_ckpt, args.demos,

@@ -20,16 +20,18 @@ import torch
 from hardware import cpu_isa, record_gemms, time_gemms
 
 
-def build(task: str, batch: int, fused: bool = False):
+def build(task: str, batch: int, fused: bool = False, method_name: str = "sac", make_base=None,
+          base_arch: str | None = None, chunk: int = 1):
+    """A method's SAC agent on ``task``'s shapes and a buffer of random rows to update it from."""
     from methods.method import MethodContext, get_method
     from methods.replay import ReplayBuffer
     from methods.sac import SACAgent, SACConfig
     from tasks.registry import get_task
 
     spec = get_task(task)
-    cls = get_method("sac")
-    method = cls(cls.Config(), MethodContext(spec, 4, 1, None, None, 1, 0, torch.Generator()))
-    cfg = SACConfig(batch_size=batch, fused_adam=fused) if fused else SACConfig(batch_size=batch)
+    cls = get_method(method_name)
+    method = cls(cls.Config(), MethodContext(spec, 4, 1, make_base, base_arch, chunk, 0, torch.Generator()))
+    cfg = SACConfig(batch_size=batch, fused_adam=fused)
     torch.manual_seed(0)
     agent = SACAgent(cfg, method.actor_in_dim, method.actor_out_dim, spec.obs_dim, method.critic_action_dim)
     method.agent = agent

@@ -86,7 +86,7 @@ class ROT(BaseActorMethod):
         self.trunk_target = None  # the critic trunk's copy the transport reward reads
         self._decisions, self._refreshed_at = 0, None
         self._lambda = torch.zeros(())
-        self._device, self._update_noise = None, self.generator  # the learner's (``to``)
+        self._update_noise = self.generator  # the filter's noise; a device generator after ``to``
 
     @property
     def pretrain_updates(self) -> int:
@@ -171,7 +171,6 @@ class ROT(BaseActorMethod):
 
     def to(self, device):
         """The demonstrations the BC term reads, and its filter's noise, on the learner's device."""
-        self._device = device
         self.demo_in, self.demo_act = self.demo_in.to(device), self.demo_act.to(device)
         if device.type == "cuda":
             self._update_noise = torch.Generator(device).manual_seed(int(torch.randint(2**62, (), generator=self.generator)))
@@ -188,7 +187,7 @@ class ROT(BaseActorMethod):
         if state.get("update_noise") is not None and self._update_noise is not self.generator:
             self._update_noise.set_state(state["update_noise"])
         if state["bc_actor"] is not None:
-            self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False).to(self._device or "cpu")
+            self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False).to(self.demo_in.device)
             self.bc_actor.load_state_dict(state["bc_actor"])
         if state["trunk_target"] is not None:
             self.trunk_target = copy.deepcopy(self.agent.critic_target.trunk).requires_grad_(False)
