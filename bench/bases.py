@@ -99,6 +99,8 @@ LATER_OPTIONS = {("eval", "rollout_mode"): "eval", ("optim", "obs_noise"): 0.0, 
 
 def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
     config_dict = to_dict(config)
+    if config_dict.get("vision", None) is None:  # a state base: its key as before image bases
+        config_dict.pop("vision", None)
     for (section, name), default in LATER_OPTIONS.items():
         if config_dict[section].get(name, default) == default:  # absent: an architecture without it
             config_dict[section].pop(name, None)
@@ -109,7 +111,7 @@ def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
 def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, root: Path,
                force: bool = False, progress: bool = True) -> BaseTrainResult:
     """Train (or fetch from ``root``) a base policy."""
-    if config.num_demos is not None:
+    if config.num_demos is not None and config.vision is None:  # image demos are cut before rendering
         if config.num_demos > dataset.num_episodes:
             raise BenchError(f"num_demos={config.num_demos} but the dataset has {dataset.num_episodes} episodes")
         dataset = DemoDataset(dataset.episodes[:config.num_demos], dataset.meta)
@@ -155,8 +157,8 @@ def key_lock(run_dir: Path):
 
 def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
                 seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
-                num_demos: int | None = None, force: bool = False,
-                progress: bool = True, file_hint: str = "--demos PATH") -> tuple[BaseTrainResult, DemoResult]:
+                num_demos: int | None = None, force: bool = False, progress: bool = True,
+                file_hint: str = "--demos PATH", obs_mode: str = "state") -> tuple[BaseTrainResult, DemoResult]:
     """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
 
     Args:
@@ -170,17 +172,42 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
         force: retrain even if stored.
         progress: progress bars on a terminal.
         file_hint: how the calling command takes a demonstration file (for error messages).
+        obs_mode: ``rgb`` trains an image base on the demos re-rendered (``tasks.image_demos``,
+            cached; demos whose replay leaves their record are left out, and said so).
     """
     from tasks.demos import data_dir
-    from tasks.registry import get_task
+    from tasks.registry import get_task, suite_module
 
     spec = get_task(task)
-    config = resolve_config(arch, spec, profile, overrides or [], seed)  # validate before any work
+    modes = getattr(suite_module(spec.suite), "OBS_MODES", ("state",))
+    if obs_mode not in modes:
+        raise BenchError(f"{spec.id}: --obs-mode {obs_mode} is not available; choose {', '.join(modes)}")
+    config = resolve_config(arch, spec, profile, overrides or [], seed, obs_mode)  # validate before any work
     demos = task_demos(spec, profile, demos_path, minari_id, num_demos, progress, file_hint)
     if not _generated(spec, demos_path, minari_id) and num_demos:
         config = replace(config, num_demos=num_demos)  # the first N of the file, in the key
-    result = train_base(spec, demos.dataset, config, data_dir() / "base", force=force, progress=progress)
+    dataset = demos.dataset if obs_mode == "state" else rendered_demos(spec, demos.dataset, config.num_demos)
+    result = train_base(spec, dataset, config, data_dir() / "base", force=force, progress=progress)
     return result, demos
+
+
+REPLAY_SEEDS = range(0, 20000)  # the resets searched for a demo's first observation (``bench demos``'s default)
+
+
+def rendered_demos(spec: TaskSpec, dataset: DemoDataset, num_demos: int | None = None) -> DemoDataset:
+    """The first ``num_demos`` demos as image demos (rendered once, then cached), diverging replays left out."""
+    from tasks.demos import data_dir
+    from tasks.image_demos import image_demos, load_images
+
+    if num_demos is not None:
+        dataset = DemoDataset(dataset.episodes[:num_demos], dataset.meta)
+    path = image_demos(spec, dataset, REPLAY_SEEDS, data_dir() / "image_demos", drop_diverging=True)
+    rendered = load_images(path)
+    dropped = rendered.meta.get("dropped", [])
+    if dropped:
+        print(f"bench: {len(dropped)} of {dataset.num_episodes} demos left out of the image demos (their replay "
+              f"leaves the record; {path})", file=sys.stderr)
+    return rendered
 
 
 def _generated(spec: TaskSpec, demos_path, minari_id) -> bool:

@@ -176,8 +176,9 @@ def cmd_train_base(args) -> int:
     _set_threads(args.threads)
     result, demos = obtain_base(args.task, args.arch, args.profile, args.set, args.seed,
                                 demos_path=args.demos, minari_id=args.minari,
-                                num_demos=args.num_demos, force=args.force)
-    summary = {"task": args.task, "arch": args.arch, "profile": args.profile, "demos": str(demos.path),
+                                num_demos=args.num_demos, force=args.force, obs_mode=args.obs_mode)
+    summary = {"task": args.task, "arch": args.arch, "profile": args.profile, "obs_mode": args.obs_mode,
+               "demos": str(demos.path),
                **result.summary()}
     if args.target_success is not None:
         path, chosen = checkpoint_near(result.run_dir, args.target_success)
@@ -215,8 +216,9 @@ def cmd_probe_base(args) -> int:
 def cmd_train(args) -> int:
     from bench.training import train_online
 
+    overrides = [*args.set, *([f"obs_mode={args.obs_mode}"] if args.obs_mode != "state" else [])]
     summary = train_online(args.task, args.method, base=args.base, seed=args.seed, profile=args.profile,
-                           steps=args.steps, overrides=args.set, out=args.out, base_checkpoint=args.base_ckpt,
+                           steps=args.steps, overrides=overrides, out=args.out, base_checkpoint=args.base_ckpt,
                            demos=args.demos, plugins=args.plugin, force=args.force)
     if args.json:
         from methods.method import get_method
@@ -242,6 +244,8 @@ def cmd_run(args) -> int:
     from bench.sweep import expand
 
     demos = _task_paths(args.demos, "--demos", default="*")
+    if args.obs_mode != "state":
+        args.set = [*args.set, f"obs_mode={args.obs_mode}"]
     specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
                             ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
                             plugins=args.plugin, variant=args.variant)
@@ -311,12 +315,13 @@ def _prepare_bases(specs, given: dict[str, str]) -> dict:
     ckpts = {}
     for spec in specs:
         key = (spec.task, spec.base)
+        obs_mode = next((o.split("=", 1)[1] for o in reversed(spec.overrides) if o.startswith("obs_mode=")), "state")
         if spec.base and spec.task in given:
             ckpts[key] = given[spec.task]
         elif spec.base and key not in ckpts:
             print(f"base policy {spec.base} for {spec.task} ...", file=sys.stderr)
             result, _ = obtain_base(spec.task, spec.base, spec.profile, demos_path=spec.demos,
-                                    file_hint="--demos TASK=PATH")
+                                    file_hint="--demos TASK=PATH", obs_mode=obs_mode)
             ckpts[key] = str(result.checkpoint)
     return ckpts
 
@@ -518,6 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minari", default=None, help="a Minari dataset id")
     p.add_argument("--num-demos", type=int, default=None,
                    help="demos to use (generated ManiSkill default: 100 quick, 1000 paper)")
+    p.add_argument("--obs-mode", default="state", choices=["state", "rgb"],
+                   help="rgb: an image base (camera frames plus the robot's joints) on the demos re-rendered")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
     p.add_argument("--threads", type=int, default=None,
@@ -554,6 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="quick", choices=profiles, help="quick (CPU-sized) or paper (default quick)")
     p.add_argument("--steps", type=int, default=None,
                    help="env steps of training (overrides the profile; more than a done run had extends it)")
+    p.add_argument("--obs-mode", default="state", choices=["state", "rgb"],
+                   help="rgb: the run sees camera frames through an image base's encoder (--set obs_mode=rgb)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. method.alpha=0.1 or sac.batch_size=256")
     p.add_argument("--out", default=None, help="run directory (default results/train/TASK/METHOD/VARIANT/seed=S)")
@@ -573,6 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", default=None, metavar="NAME",
                    help="name what --set changes (runs go to BASE-NAME, beside the unchanged ones)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
+    p.add_argument("--obs-mode", default="state", choices=["state", "rgb"],
+                   help="rgb: runs on camera frames through an image base's encoder (same as --set obs_mode=rgb)")
     p.add_argument("--set", action="append", default=[], metavar="[METHOD:]KEY=VALUE",
                    help="override for every run (with METHOD: for that method's runs only)")
     p.add_argument("--demos", action="append", default=[], metavar="[TASK=]PATH",

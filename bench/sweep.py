@@ -109,7 +109,8 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
         if not method_names:
             raise BenchError(f"ablation {ablation!r} is declared by {', '.join(owners)}, none of --methods {methods}")
     shared, per_method = _split_overrides(overrides or [], method_names)
-    backbone = next((item.split("=", 1)[1] for item in reversed(shared) if item.startswith("backbone=")), "sac")
+    backbone, obs_mode = (next((item.split("=", 1)[1] for item in reversed(shared) if item.startswith(f"{key}=")),
+                               default) for key, default in (("backbone", "sac"), ("obs_mode", "state")))
     specs, skipped = [], []
     for spec in resolve_tasks(tasks):
         ok, reason = spec.availability()
@@ -118,7 +119,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
             continue
         for name in method_names:
             cls = get_method(name)
-            why = refusal(cls, base, backbone)
+            why = refusal(cls, base, backbone, obs_mode)
             if why:
                 if methods != "all":
                     raise BenchError(why)

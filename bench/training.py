@@ -30,8 +30,10 @@ from methods.engine import Diverged, Engine, EngineConfig
 from methods.method import MethodContext, get_method, load_plugin, refusal
 from methods.ppo import PPOConfig
 from methods.sac import SACConfig
-from tasks.errors import BenchError
-from tasks.registry import get_task
+from tasks.errors import BenchError, unknown_choice
+from tasks.registry import get_task, suite_module
+
+OBS_MODES = ("state", "rgb")
 
 PACKAGES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "mani-skill", "sapien",
             "stable-baselines3", "peft", "bench")
@@ -63,6 +65,8 @@ class RunConfig:
             (BeT with dropout kept on, as the official code runs it), None: the mode its checkpoint prefers.
         backbone: the RL core, ``sac`` or ``ppo`` (``methods.ppo``, settings in ``ppo``; its
             discount is ``sac.gamma``).
+        obs_mode: ``state``, or ``rgb``: the envs render, an image base's frozen encoder turns each
+            frame (with the robot's joints) into the embedding every network and buffer sees.
     """
 
     task: str
@@ -72,6 +76,7 @@ class RunConfig:
     seed: int
     base_rollout: str | None = None
     backbone: str = "sac"
+    obs_mode: str = "state"
     engine: EngineConfig = field(default_factory=EngineConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -94,7 +99,7 @@ def stored_overrides(config: dict, skip: tuple[str, ...] = ()) -> list[str]:
                 continue
             text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
             out.append(f"{section}.{key}={text}")
-    for key in ("backbone", "base_rollout"):
+    for key in ("backbone", "base_rollout", "obs_mode"):
         if config.get(key) is not None and key not in skip:
             out.append(f"{key}={config[key]}")
     return out
@@ -127,8 +132,13 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
     if config.engine.total_steps is None:
         total = PAPER_STEPS_CHUNKED if base == "diffusion" else PAPER_STEPS
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
-    if refusal(cls, base, config.backbone):
-        raise BenchError(refusal(cls, base, config.backbone))
+    if config.obs_mode not in OBS_MODES:
+        raise unknown_choice("obs_mode", config.obs_mode, OBS_MODES)
+    modes = getattr(suite_module(spec.suite), "OBS_MODES", ("state",))
+    if config.obs_mode not in modes:
+        raise BenchError(f"{spec.id}: obs_mode {config.obs_mode} is not available; choose {', '.join(modes)}")
+    if refusal(cls, base, config.backbone, config.obs_mode):
+        raise BenchError(refusal(cls, base, config.backbone, config.obs_mode))
     if config.backbone == "ppo" and (config.sac.n_step > 1 or cls.relabels_episodes or config.method is not None
                                      and getattr(config.method, "offline_ratio", 0)):
         raise BenchError(f"{method} with backbone=ppo: PPO learns on-policy from its own rollouts "
@@ -253,6 +263,8 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         make_base, chunk, base_info = None, 1, {}
         if cls.uses_base:
             make_base, chunk, base_info = _base_factory(spec, config, base_checkpoint, demos, progress)
+            if config.obs_mode != "state":
+                base_info["encoder_dim"] = make_base.encoder.out_dim
             config_dict["base_checkpoint"] = base_info["checkpoint"]
         if config.engine.threads:  # as the engine will, so run.json records the count the run uses
             torch.set_num_threads(config.engine.threads)
@@ -363,13 +375,14 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
 
     spec, cls = get_task(config.task), get_method(config.method_name)
     torch.manual_seed(config.seed)
+    encoder = getattr(make_base, "encoder", None)  # an image base's, at the env boundary
     ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
                         generator=torch.Generator().manual_seed(config.seed + 2), demos=demos,
-                        backbone=config.backbone)
-    workers = config.engine.env_workers
-    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1, workers=workers)
-    train_env = make_vec_env(spec, config.engine.num_envs, config.seed, workers=workers) if cls.learns else eval_env
+                        backbone=config.backbone, obs_dim=encoder.out_dim if encoder else spec.obs_dim)
+    envs = dict(workers=config.engine.env_workers, obs_mode=config.obs_mode, encoder=encoder)
+    eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1, **envs)
+    train_env = make_vec_env(spec, config.engine.num_envs, config.seed, **envs) if cls.learns else eval_env
     try:
         method = cls(config.method, ctx)
         return Engine(config.engine, config.sac, method, train_env, eval_env, store, config.seed,
@@ -408,28 +421,51 @@ def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
         from bench.bases import obtain_base
 
         result, _ = obtain_base(spec.id, config.base, config.base_profile, seed=0, demos_path=demos,
-                                progress=progress)
+                                progress=progress, obs_mode=config.obs_mode)
         checkpoint, info = result.checkpoint, {"offline_success": result.final_success,
                                                "offline_episodes": result.final_episodes}
     else:
         info = {}
-    make_base, chunk, loaded = load_base(spec, config.base, checkpoint, config.base_rollout)
+    make_base, chunk, loaded = load_base(spec, config.base, checkpoint, config.base_rollout, config.obs_mode)
     return make_base, chunk, {**loaded, **info}
 
 
-def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None):
-    """(make_base(num_envs, seed), chunk, info) for a base checkpoint of ``spec``."""
-    from methods.base.frozen import FrozenPolicy, load_model, resolve_rollout_mode
+class BaseFactory:
+    """``(num_envs, seed) -> FrozenPolicy`` of one loaded base; ``encoder``: an image base's
+    frozen ``FrameEncoder`` (the envs turn frames into its embeddings), None for a state base."""
+
+    def __init__(self, model, stats, task_id: str, rollout_mode: str, encoder=None):
+        self.model, self.stats, self.task_id, self.rollout_mode = model, stats, task_id, rollout_mode
+        self.encoder = encoder
+
+    def __call__(self, num_envs: int, seed: int):
+        from methods.base.frozen import FrozenPolicy
+
+        return FrozenPolicy(self.model, self.stats, num_envs, seed=seed, task_id=self.task_id,
+                            rollout_mode=self.rollout_mode)
+
+
+def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None, obs_mode: str = "state"):
+    """(make_base, chunk, info) for a base checkpoint of ``spec`` (``make_base``: a ``BaseFactory``)."""
+    from methods.base.frozen import load_model, resolve_rollout_mode
+    from methods.base.vision import FrameEncoder, VisualPolicy, embedding_stats
 
     model, stats, payload = load_model(checkpoint, spec.id)
-    mode = resolve_rollout_mode(model, payload, rollout_mode)
     if payload["arch"] != arch:
         raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {arch}")
-    if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
-        raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
+    encoder = None
+    if isinstance(model, VisualPolicy) != (obs_mode == "rgb"):
+        sees = "camera frames (an image base): run it with --obs-mode rgb" if isinstance(model, VisualPolicy) else \
+            "states: --obs-mode rgb needs a base trained with `bench train-base ... --obs-mode rgb`"
+        raise BenchError(f"base checkpoint {checkpoint} sees {sees}")
+    if isinstance(model, VisualPolicy):
+        state_dim, encoder = model.encoder.state_dim, FrameEncoder(model.encoder)
+        model, stats = model.policy, embedding_stats(stats, encoder.out_dim)
+    else:
+        state_dim = model.obs_dim
+    mode = resolve_rollout_mode(model, payload, rollout_mode)
+    if (state_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
+        raise BenchError(f"base checkpoint {checkpoint} has dims {(state_dim, model.act_dim)}, "
                          f"the task {(spec.obs_dim, spec.act_dim)}")
-
-    def make_base(num_envs: int, seed: int) -> FrozenPolicy:
-        return FrozenPolicy(model, stats, num_envs, seed=seed, task_id=spec.id, rollout_mode=mode)
-
-    return make_base, model.act_horizon, {"checkpoint": str(checkpoint), "arch": payload["arch"], "rollout_mode": mode}
+    info = {"checkpoint": str(checkpoint), "arch": payload["arch"], "rollout_mode": mode}
+    return BaseFactory(model, stats, spec.id, mode, encoder), model.act_horizon, info

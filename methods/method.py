@@ -19,6 +19,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
 | ``backbones`` | the RL cores the method runs on (``("sac",)``; Policy Decorator and Residual RL also ``"ppo"``, ``--set backbone=ppo``) |
+| ``image_obs`` | can run on image observations (``obs_mode=rgb``): it reads the observation only as a vector (the frozen encoder's embedding) and never reaches into the base's own inputs (default False; the base alone, Policy Decorator, Residual RL and JSRL: True) |
 | ``refuses_base(arch)`` (classmethod) | why the method cannot run on a base of that architecture (None: it can), checked before any work |
 | ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
 
@@ -115,6 +116,7 @@ class MethodContext:
         backbone: the RL core the run learns with, ``sac`` or ``ppo`` (``methods.ppo``).
         demos: (num_demos or None) -> the task's ``DemoDataset`` (the run's ``--demos`` file, else
             the task's source, as for base training); loaded only when called.
+        obs_dim: the observation width the method sees (an image base's embedding; None: the task's state).
     """
 
     spec: TaskSpec
@@ -127,6 +129,7 @@ class MethodContext:
     generator: torch.Generator
     demos: Callable | None = None
     backbone: str = "sac"
+    obs_dim: int | None = None
 
 
 @dataclass
@@ -151,11 +154,12 @@ class Method:
     relabels_episodes: ClassVar[bool] = False
     random_warmup: ClassVar[bool] = True
     backbones: ClassVar[tuple[str, ...]] = ("sac",)
+    image_obs: ClassVar[bool] = False
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
         self.spec = ctx.spec
-        self.obs_dim, self.act_dim, self.chunk = ctx.spec.obs_dim, ctx.spec.act_dim, ctx.chunk
+        self.obs_dim, self.act_dim, self.chunk = ctx.obs_dim or ctx.spec.obs_dim, ctx.spec.act_dim, ctx.chunk
         self.generator = ctx.generator
         self.agent = None  # set by the engine once the networks exist
 
@@ -442,8 +446,11 @@ def load_plugin(path: str | Path) -> dict:
 BACKBONES = ("sac", "ppo")
 
 
-def refusal(cls: type[Method], base: str | None, backbone: str = "sac") -> str | None:
-    """Why ``cls`` cannot run with this base architecture and backbone (None: it can)."""
+def refusal(cls: type[Method], base: str | None, backbone: str = "sac", obs_mode: str = "state") -> str | None:
+    """Why ``cls`` cannot run with this base architecture, backbone and observation mode (None: it can)."""
+    if obs_mode != "state" and not cls.image_obs:
+        able = ", ".join(m.name for m in list_methods() if m.image_obs)
+        return f"{cls.name} cannot run on image observations (obs_mode {obs_mode}); those that can: {able}"
     if backbone not in BACKBONES:
         return unknown_choice("backbone", backbone, BACKBONES).args[0]
     if cls.learns and backbone not in cls.backbones:  # the base alone learns nothing: any backbone's reference

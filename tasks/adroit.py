@@ -46,6 +46,8 @@ def check_available(spec: TaskSpec) -> tuple[bool, str]:
 OBS_MODES = ("state", "rgb")
 IMAGE_SIZE = 128
 CAMERA = "vil_camera"
+CAMERAS = (CAMERA,)
+IMAGE_SHAPE = (IMAGE_SIZE, IMAGE_SIZE, 3)  # cameras side by side (one here)
 CHEAP_RENDERING = {"shadows": False, "reflections": False, "skybox": False}  # recorded with image demos
 
 
@@ -71,3 +73,15 @@ def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state
 def render(env: gym.Env) -> np.ndarray:
     """The current frame, (IMAGE_SIZE, IMAGE_SIZE, 3) uint8 (a copy: the renderer reuses its buffer)."""
     return np.array(env.render(), dtype=np.uint8)
+
+
+def split_obs(env: gym.Env, obs) -> tuple[np.ndarray, np.ndarray]:
+    """(state, frame) of an ``rgb`` env's observation: the state vector, and the frame rendered now."""
+    return np.asarray(obs), render(env)
+
+
+def render_settings() -> dict:
+    """What decides the frames (keys image demos' caches)."""
+    from importlib.metadata import version
+
+    return {"size": IMAGE_SIZE, "camera": CAMERA, "rendering": CHEAP_RENDERING, "mujoco": version("mujoco")}

@@ -13,21 +13,22 @@ import numpy as np
 from tasks.registry import TaskSpec, register_task
 
 MANISKILL_HORIZON = 200
+PANDA_PROPRIO = 18  # the state starts with the Panda's 9 joint positions and 9 velocities
 
 register_task(TaskSpec(
-    id="maniskill/StackCube", suite="maniskill", env_id="StackCube-v1",
+    id="maniskill/StackCube", suite="maniskill", env_id="StackCube-v1", proprio_dim=PANDA_PROPRIO,
     control_mode="pd_ee_delta_pos", obs_dim=48, act_dim=4, horizon=MANISKILL_HORIZON,
     paper_obs_dim=55, demo_source="motion_planning", paper_num_demos=1000,
     paper_base_success={"bet": 0.71, "bet_modified": 0.67, "diffusion": 0.99, "mlp": 0.0},
 ))
 register_task(TaskSpec(
-    id="maniskill/PegInsertionSide", suite="maniskill", env_id="PegInsertionSide-v1",
+    id="maniskill/PegInsertionSide", suite="maniskill", env_id="PegInsertionSide-v1", proprio_dim=PANDA_PROPRIO,
     control_mode="pd_ee_delta_pose", obs_dim=43, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=50, demo_source="motion_planning", paper_num_demos=1000,
     paper_base_success={"bet": 0.15, "bet_modified": 0.13},
 ))
 register_task(TaskSpec(
-    id="maniskill/TurnFaucet", suite="maniskill", env_id="TurnFaucet-v1",
+    id="maniskill/TurnFaucet", suite="maniskill", env_id="TurnFaucet-v1", proprio_dim=PANDA_PROPRIO,
     control_mode="pd_ee_delta_pose", obs_dim=33, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=43, demo_source="none", paper_num_demos=1000,
     paper_base_success={"bet": 0.41, "bet_modified": 0.35, "diffusion": 0.55, "mlp": 0.10},
@@ -63,15 +64,16 @@ def _relocate_success(obs: np.ndarray) -> np.ndarray:
 
 
 ADROIT = [
-    # name, obs, act, horizon, base success (BeT, modified), success from observations
-    ("Door", 39, 28, 300, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}, _door_success),
-    ("Pen", 45, 24, 200, {"bet": 0.65, "bet_modified": 0.63}, _pen_success),
-    ("Hammer", 46, 26, 400, {"bet": 0.23, "bet_modified": 0.21}, None),
-    ("Relocate", 39, 30, 400, {"bet": 0.20, "bet_modified": 0.13}, _relocate_success),
+    # name, obs, act, horizon, base success (BeT, modified), success from observations, hand
+    # joints leading the state (gymnasium-robotics' _get_obs: Door drops its first arm slide)
+    ("Door", 39, 28, 300, {"bet": 0.78, "bet_modified": 0.77, "diffusion": 0.99}, _door_success, 27),
+    ("Pen", 45, 24, 200, {"bet": 0.65, "bet_modified": 0.63}, _pen_success, 24),
+    ("Hammer", 46, 26, 400, {"bet": 0.23, "bet_modified": 0.21}, None, 26),
+    ("Relocate", 39, 30, 400, {"bet": 0.20, "bet_modified": 0.13}, _relocate_success, 30),
 ]
-for name, obs_dim, act_dim, horizon, base, success_from_obs in ADROIT:
+for name, obs_dim, act_dim, horizon, base, success_from_obs, proprio_dim in ADROIT:
     register_task(TaskSpec(
-        id=f"adroit/{name}", suite="adroit", env_id=f"AdroitHand{name}-v1",
+        id=f"adroit/{name}", suite="adroit", env_id=f"AdroitHand{name}-v1", proprio_dim=proprio_dim,
         obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, paper_obs_dim=obs_dim,
         demo_source="minari", minari_id=f"D4RL/{name.lower()}/human-v2", paper_num_demos=25,
         paper_base_success=base, success_from_obs=success_from_obs,
@@ -88,6 +90,6 @@ EXTRA = [
 for name, control_mode, obs_dim, act_dim in EXTRA:
     register_task(TaskSpec(
         id=f"maniskill/{name}", suite="maniskill", env_id=f"{name}-v1", control_mode=control_mode,
-        obs_dim=obs_dim, act_dim=act_dim, horizon=MANISKILL_HORIZON,
+        obs_dim=obs_dim, act_dim=act_dim, horizon=MANISKILL_HORIZON, proprio_dim=PANDA_PROPRIO,
         demo_source="motion_planning", notes="extra task, not in the paper",
     ))

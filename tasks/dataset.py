@@ -29,7 +29,8 @@ from tasks.registry import TaskSpec
 
 @dataclass
 class Episode:
-    """One demonstration. ``observations[t]`` is the observation ``actions[t]`` was taken at."""
+    """One demonstration. ``observations[t]`` is the observation ``actions[t]`` was taken at
+    (and ``images[t]``, (T, H, W, 3) uint8, its camera frame, in image demos)."""
 
     observations: np.ndarray
     actions: np.ndarray
@@ -37,6 +38,7 @@ class Episode:
     success: np.ndarray | None = None
     final_observation: np.ndarray | None = None
     seed: int | None = None
+    images: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)

@@ -92,7 +92,8 @@ class TaskEnv(gym.Env):
         terminate_on_success: end episodes at first success (the paper's setting).
         model_split: object variants, for tasks that have them ("target", "source", "all").
         obs_mode: ``state`` (the task's vector), or ``rgb`` where the suite renders: a dict of
-            ``state`` and ``rgb`` (the frame after the step, uint8 H x W x 3).
+            ``state`` and ``rgb`` (the frame after the step, uint8 H x W x 3, several cameras side
+            by side: the suite's ``IMAGE_SHAPE`` and ``CAMERAS``).
     """
 
     metadata = {"render_modes": []}
@@ -112,9 +113,8 @@ class TaskEnv(gym.Env):
         state = gym.spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), np.float32)
         self.observation_space = state
         if obs_mode == "rgb":
-            size = self.suite.IMAGE_SIZE
             self.observation_space = gym.spaces.Dict(
-                {"state": state, "rgb": gym.spaces.Box(0, 255, (size, size, 3), np.uint8)})
+                {"state": state, "rgb": gym.spaces.Box(0, 255, self.suite.IMAGE_SHAPE, np.uint8)})
         self.action_space = self.sim.action_space
         self._t = 0
         self._success_once = False
@@ -131,8 +131,10 @@ class TaskEnv(gym.Env):
 
     def _observe(self, obs):
         # A copy: the simulator may hand out the same buffer at every step.
-        state = np.array(obs, dtype=np.float32)
-        return state if self.obs_mode == "state" else {"state": state, "rgb": self.suite.render(self.sim)}
+        if self.obs_mode == "state":
+            return np.array(obs, dtype=np.float32)
+        state, frame = self.suite.split_obs(self.sim, obs)
+        return {"state": np.array(state, dtype=np.float32), "rgb": np.array(frame, dtype=np.uint8)}
 
     def step(self, action):
         obs, _, _, _, info = self.sim.step(action)

@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 from collections.abc import Iterable
-from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -75,10 +74,8 @@ def replay(env, episode: Episode, seed: int, label: str) -> dict[str, np.ndarray
 
 
 def fingerprint(spec: TaskSpec, dataset: DemoDataset) -> str:
-    suite = suite_module(spec.suite)
-    digest = hashlib.sha256(json.dumps({"task": spec.id, "size": suite.IMAGE_SIZE, "camera": suite.CAMERA,
-                                        "rendering": suite.CHEAP_RENDERING, "mujoco": version("mujoco")},
-                                       sort_keys=True).encode())
+    settings = suite_module(spec.suite).render_settings()
+    digest = hashlib.sha256(json.dumps({"task": spec.id, **settings}, sort_keys=True).encode())
     for episode in dataset.episodes:
         digest.update(np.ascontiguousarray(episode.observations).tobytes())
         digest.update(np.ascontiguousarray(episode.actions).tobytes())
@@ -136,10 +133,12 @@ def image_demos(task: str | TaskSpec, dataset: DemoDataset, seeds: Iterable[int]
     return path
 
 
-def load_images(path: Path) -> tuple[DemoDataset, list[np.ndarray]]:
-    """An image demo file: its state dataset and each episode's frames."""
+def load_images(path: Path) -> DemoDataset:
+    """An image demo file as a dataset whose episodes carry their frames (``Episode.images``)."""
     dataset = DemoDataset.load(path)
     with np.load(path, allow_pickle=False) as data:
         images = data["images"]
-    starts = np.cumsum([0] + [len(e) for e in dataset.episodes])
-    return dataset, [images[a:b] for a, b in zip(starts[:-1], starts[1:])]
+    start = 0
+    for episode in dataset.episodes:
+        episode.images, start = images[start:start + len(episode)], start + len(episode)
+    return dataset

@@ -72,7 +72,13 @@ def check_available(spec: TaskSpec) -> tuple[bool, str]:
     return True, ""
 
 
-OBS_MODES = ("state",)  # ManiSkill's cameras are not wired into bench yet
+OBS_MODES = ("state", "rgb")
+# ``rgb``: the paper's TurnFaucet camera setting, 64x64 frames from the base camera and the hand
+# camera (the Panda with its wrist camera, ``panda_wristcam``: the same arm, joints and state),
+# side by side in one (64, 128, 3) frame. RGB only (the paper's is RGBD).
+CAMERAS = ("base_camera", "hand_camera")
+CAMERA_SIZE = 64
+IMAGE_SHAPE = (CAMERA_SIZE, CAMERA_SIZE * len(CAMERAS), 3)
 
 
 def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state") -> gym.Env:
@@ -85,19 +91,35 @@ def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
     kwargs = dict(spec.env_kwargs)
+    if obs_mode == "rgb":  # the state as well, for the robot's joints beside the frames
+        kwargs.update(robot_uids="panda_wristcam", sensor_configs=dict(width=CAMERA_SIZE, height=CAMERA_SIZE))
     env_id = spec.env_id
     model_ids = spec.model_ids(model_split) if spec.source_model_ids else ()
     if model_ids:
         env_id, kwargs["model_ids"] = SPLIT_ENV_IDS[spec.env_id], model_ids
     try:
         env = gym.make(
-            env_id, obs_mode="state", control_mode=spec.control_mode, sim_backend="physx_cpu",
+            env_id, obs_mode="state" if obs_mode == "state" else "state+rgb", control_mode=spec.control_mode,
+            sim_backend="physx_cpu",
             render_mode=None, render_backend=render_backend(), reward_mode="sparse",
             max_episode_steps=spec.horizon, **kwargs,
         )
     except RuntimeError as error:
         raise (explain_vulkan_failure(error) or error) from error
     return CPUGymWrapper(env, ignore_terminations=True)
+
+
+def split_obs(env, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(state, frame) of an ``rgb`` env's observation: the state vector (as in ``state`` mode), and
+    the cameras' frames side by side."""
+    cameras = obs["sensor_data"]
+    return np.asarray(obs["state"]), np.concatenate([np.asarray(cameras[c]["rgb"]) for c in CAMERAS], axis=1)
+
+
+def render_settings() -> dict:
+    from importlib.metadata import version
+
+    return {"shape": list(IMAGE_SHAPE), "cameras": list(CAMERAS), "mani_skill": version("mani_skill")}
 
 
 def _register_split_envs() -> None:

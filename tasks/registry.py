@@ -28,6 +28,8 @@ class TaskSpec:
         control_mode: the controller the actions are expressed in (ManiSkill only).
         obs_dim: flat state-observation size in this project's simulator version.
         act_dim: action size; actions live in [-1, 1]^act_dim.
+        proprio_dim: how many leading entries of the state are the robot's own joints (what an
+            image policy gets beside its camera); None if the state does not start with them.
         horizon: episode length limit in simulator steps (the paper's, appendix ``tab:tasks``).
         success_signal: how success is read, documented for users.
         success_from_obs: the env's success test read off observations ((N, D) -> (N,) bool), for
@@ -51,6 +53,7 @@ class TaskSpec:
     obs_dim: int
     act_dim: int
     horizon: int
+    proprio_dim: int | None = None
     control_mode: str | None = None
     success_signal: str = 'info["success"] at the step'
     success_from_obs: Callable[[np.ndarray], np.ndarray] | None = None

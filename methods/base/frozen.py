@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from methods.base.models import BaseModel, dropout_archs, get_arch
+from methods.base.vision import VisualPolicy
 from tasks.dataset import NormStats
 from tasks.errors import BenchError, unknown_choice
 
@@ -223,12 +224,17 @@ class FrozenPolicy:
 def checkpoint_payload(model: BaseModel, stats: NormStats, task_id: str, extra: dict | None = None,
                        rollout_mode: str = "eval") -> dict:
     """What a base checkpoint holds: weights, config, normalisation stats (plain types);
-    ``rollout_mode`` is the mode the base prefers to act in."""
-    config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
-    return {"format": CHECKPOINT_FORMAT, "arch": model.arch_name, "task": task_id,
-            "obs_dim": model.obs_dim, "act_dim": model.act_dim, "config": config,
-            "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {},
-            "rollout_mode": check_rollout_mode(model, rollout_mode)}
+    ``rollout_mode`` is the mode the base prefers to act in. An image base (``VisualPolicy``)
+    adds ``vision``, what rebuilds its encoder; its ``obs_dim`` is the embedding's."""
+    inner = model.policy if isinstance(model, VisualPolicy) else model
+    config = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(inner.config).items()}
+    payload = {"format": CHECKPOINT_FORMAT, "arch": inner.arch_name, "task": task_id,
+               "obs_dim": inner.obs_dim, "act_dim": inner.act_dim, "config": config,
+               "stats": stats.to_dict(), "state_dict": model.state_dict(), "extra": extra or {},
+               "rollout_mode": check_rollout_mode(inner, rollout_mode)}
+    if isinstance(model, VisualPolicy):
+        payload["vision"] = model.describe()
+    return payload
 
 
 def save_checkpoint(path: str | os.PathLike, model: BaseModel, stats: NormStats, task_id: str,
@@ -248,6 +254,7 @@ def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[Bas
     """Read a checkpoint (``weights_only=True``); reject another task's or a malformed one.
 
     The payload's ``rollout_mode`` is the mode the base prefers ("eval" for older checkpoints).
+    An image base comes back as a ``VisualPolicy`` (``payload["vision"]`` set).
     """
     path = Path(path)
     if not path.is_file():
@@ -268,6 +275,8 @@ def load_model(path: str | os.PathLike, task_id: str | None = None) -> tuple[Bas
     if task_id is not None and payload["task"] != task_id:
         raise BenchError(f"checkpoint {path.name} was trained on {payload['task']}, not {task_id}")
     model = arch_cls(payload["obs_dim"], payload["act_dim"], config)
+    if "vision" in payload:
+        model = VisualPolicy.build(model, payload["vision"])
     try:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as error:

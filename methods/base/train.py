@@ -21,12 +21,13 @@ import torch
 
 from methods.base.frozen import FrozenPolicy, Normalizer, check_rollout_mode
 from methods.base.models import BaseModel, WindowSpec, get_arch
+from methods.base.vision import FrameEncoder, ImageEncoder, VisionConfig, VisualPolicy, embedding_stats
 from methods.config import apply_overrides
 from methods.evaluation import evaluate
 from tasks.dataset import DemoDataset, NormStats
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError, unknown_choice
-from tasks.registry import TaskSpec
+from tasks.registry import TaskSpec, suite_module
 
 PROFILES = ("quick", "paper")
 
@@ -92,12 +93,24 @@ class BaseTrainConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     seed: int = 0
     num_demos: int | None = None
+    vision: VisionConfig | None = None  # set: an image base (``methods.base.vision``)
 
 
-def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
-    """The paper's settings (appendix ``tab:bet_train``, ``tab:diffusion_train``) or a CPU-sized profile."""
+def default_config(arch: str, suite: str, profile: str, obs_mode: str = "state") -> BaseTrainConfig:
+    """The paper's settings (appendix ``tab:bet_train``, ``tab:diffusion_train``) or a CPU-sized
+    profile; ``obs_mode="rgb"`` adds the image encoder's defaults."""
     if profile not in PROFILES:
         raise unknown_choice("profile", profile, PROFILES)
+    if obs_mode not in ("state", "rgb"):
+        raise unknown_choice("obs_mode", obs_mode, ("state", "rgb"))
+    config = _default_config(arch, suite, profile)
+    if obs_mode == "state":
+        return config
+    large = suite_module(suite).IMAGE_SHAPE[0] >= 128  # Adroit's frames: the quick profile pools them
+    return replace(config, vision=VisionConfig(pool=2 if profile == "quick" and large else 1))
+
+
+def _default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
     _, model_cls = get_arch(arch)
     model = model_cls()
     if profile == "paper":
@@ -127,9 +140,12 @@ def default_config(arch: str, suite: str, profile: str) -> BaseTrainConfig:
     return BaseTrainConfig(arch, model, optim, EvalConfig(every=every, episodes=20, final_episodes=100))
 
 
-def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str], seed: int) -> BaseTrainConfig:
-    config = replace(default_config(arch, spec.suite, profile), seed=seed)
+def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str], seed: int,
+                   obs_mode: str = "state") -> BaseTrainConfig:
+    config = replace(default_config(arch, spec.suite, profile, obs_mode), seed=seed)
     config = apply_overrides(config, overrides)
+    if config.vision is not None and config.optim.obs_noise:
+        raise BenchError("optim.obs_noise is for state bases; an image base is augmented by vision.shift")
     if config.optim.steps < 1 or config.optim.batch_size < 1 or config.optim.lr <= 0:
         raise BenchError("optim.steps and optim.batch_size must be >= 1 and optim.lr > 0")
     if config.optim.obs_noise < 0 or config.optim.obs_std_floor < 0:
@@ -169,6 +185,21 @@ class WindowSampler:
         return self.obs[self.obs_index[idx]], self.actions[self.act_index[idx]]
 
 
+class ImageWindowSampler(WindowSampler):
+    """Windows of (raw states, uint8 frames): an image base's encoder scales its own inputs."""
+
+    def __init__(self, dataset: DemoDataset, window: WindowSpec, norm: Normalizer):
+        super().__init__(dataset, window, norm)
+        if any(e.images is None for e in dataset.episodes):
+            raise BenchError("an image base needs image demonstrations (tasks.image_demos)")
+        self.obs = torch.from_numpy(np.concatenate([e.observations for e in dataset.episodes]))
+        self.images = torch.from_numpy(np.concatenate([e.images for e in dataset.episodes]))
+
+    def batch(self, idx):
+        rows = self.obs_index[idx]
+        return (self.obs[rows], self.images[rows]), self.actions[self.act_index[idx]]
+
+
 def _lr_lambda(optim: OptimConfig):
     def f(step: int) -> float:
         if optim.warmup <= 0:
@@ -194,16 +225,25 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     arch_cls, _ = get_arch(config.arch)
-    model: BaseModel = arch_cls(spec.obs_dim, spec.act_dim, config.model)
     stats = training_stats(dataset, config.optim)
     norm = Normalizer(stats)
-    sampler = WindowSampler(dataset, model.window, norm)
+    eval_encoder = None
+    if config.vision is None:
+        model: BaseModel = arch_cls(spec.obs_dim, spec.act_dim, config.model)
+        sampler = WindowSampler(dataset, model.window, norm)
+    else:
+        encoder = ImageEncoder(config.vision, spec.obs_dim, spec.proprio_dim, len(suite_module(spec.suite).CAMERAS))
+        encoder.set_state_stats(stats)
+        model = VisualPolicy(arch_cls(encoder.out_dim, spec.act_dim, config.model), encoder)
+        sampler = ImageWindowSampler(dataset, model.window, norm)
+        eval_encoder = FrameEncoder(copy.deepcopy(encoder))
     model.prepare(sampler.actions, generator)
     o = config.optim
     opt = torch.optim.AdamW(model.parameters(), lr=o.lr, betas=(o.beta1, 0.999), weight_decay=o.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(o))
     ema = copy.deepcopy(model).requires_grad_(False) if o.ema_decay > 0 else None
-    eval_env = make_vec_env(spec, config.eval.envs, seed=config.seed, model_split=config.eval.model_split)
+    eval_env = make_vec_env(spec, config.eval.envs, seed=config.seed, model_split=config.eval.model_split,
+                            obs_mode="state" if eval_encoder is None else "rgb", encoder=eval_encoder)
     evals, log_rows, best, best_model = [], [], (-1.0, 0), None
     mode = config.eval.rollout_mode
     start, losses = time.time(), []
@@ -274,6 +314,9 @@ def training_stats(dataset: DemoDataset, optim: OptimConfig) -> NormStats:
 
 
 def _evaluate(model: BaseModel, stats: NormStats, env, episodes: int, seed: int, mode: str = "eval") -> dict:
+    if isinstance(model, VisualPolicy):  # the encoder at the env boundary, the policy on its embeddings
+        env.encoder = FrameEncoder(copy.deepcopy(model.encoder))
+        model, stats = model.policy, embedding_stats(stats, model.encoder.out_dim)
     policy = FrozenPolicy(copy.deepcopy(model), stats, env.num_envs, seed=seed, rollout_mode=mode)
     return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
 

@@ -10,6 +10,7 @@ from methods.method import EVAL_BASE, BasePolicyMethod, register_method
 @register_method
 class BaseOnly(BasePolicyMethod):
     name = "base"
+    image_obs = True
     learns = False
     description = "the frozen base policy alone"
 

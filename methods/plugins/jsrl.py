@@ -40,6 +40,7 @@ class JSRLConfig:
 @register_method
 class JSRL(BasePolicyMethod):
     name = "jsrl"
+    image_obs = True
     Config = JSRLConfig
     description = "Jump-Start RL: the base guides the first h steps, a new SAC policy the rest"
     eval_metrics = ("jsrl_h", "jsrl_combined_success")

@@ -122,6 +122,7 @@ class DecoratorConfig:
 @register_method
 class PolicyDecorator(ResidualMethod):
     name = "policy_decorator"
+    image_obs = True
     Config = DecoratorConfig
     description = "residual SAC with bounded residuals and progressive exploration (Yuan et al. 2025)"
     ablations = ABLATIONS

@@ -1,4 +1,4 @@
-"""Image observations (``obs_mode=rgb``) on Adroit, and state demos re-rendered as image demos:
+"""Image observations (``obs_mode=rgb``) on Adroit and ManiSkill, and state demos re-rendered as image demos:
 shapes and dtypes, gymnasium's checker, the same seed giving the same frames, the state part
 unchanged, and a replay that leaves its record refused with the episode and step named."""
 
@@ -35,10 +35,24 @@ def test_adroit_rgb_observations_are_uint8_frames_beside_the_unchanged_state():
     check_env(make_env("adroit/Pen", obs_mode="rgb").unwrapped, skip_render_check=True)
 
 
+def test_maniskill_rgb_observations_are_its_two_cameras_side_by_side_beside_the_unchanged_state():
+    env, plain = make_env("maniskill/StackCube", obs_mode="rgb"), make_env("maniskill/StackCube")
+    obs, _ = env.reset(seed=3)
+    assert obs["rgb"].shape == (64, 128, 3) and obs["rgb"].dtype == np.uint8
+    assert np.array_equal(obs["state"], plain.reset(seed=3)[0])  # the wrist camera changes no joint
+    base, hand = obs["rgb"][:, :64], obs["rgb"][:, 64:]
+    assert base.std() > 10 and hand.std() > 10 and not np.array_equal(base, hand)
+    action = np.array([0.5, 0.0, -0.5, 1.0], np.float32)
+    after, *_ = env.step(action)
+    assert np.array_equal(after["state"], plain.step(action)[0]) and not np.array_equal(after["rgb"], obs["rgb"])
+    again, _ = env.reset(seed=3)
+    assert np.array_equal(again["rgb"], obs["rgb"])
+    env.close()
+    plain.close()
+
+
 def test_a_mode_a_suite_lacks_is_refused_in_one_line():
-    with pytest.raises(BenchError, match=r"^maniskill/StackCube: obs_mode 'rgb' is not available; choose state$"):
-        make_env("maniskill/StackCube", obs_mode="rgb")
-    with pytest.raises(BenchError, match="choose state, rgb"):
+    with pytest.raises(BenchError, match=r"^adroit/Pen: obs_mode 'depth' is not available; choose state, rgb$"):
         make_env("adroit/Pen", obs_mode="depth")
 
 
@@ -62,7 +76,8 @@ def _record(path, seeds, steps=12):
 def test_state_demos_rerender_to_the_frames_of_their_replay_and_are_cached(tmp_path):
     dataset = _record(tmp_path / "pen.npz", seeds=(10, 12))
     path = image_demos("adroit/Pen", dataset, seeds=range(5, 20), cache=tmp_path / "cache")
-    loaded, frames = load_images(path)
+    loaded = load_images(path)
+    frames = [e.images for e in loaded.episodes]
     with np.load(path) as data:
         assert data["seeds"].tolist() == [10, 12] and data["images"].dtype == np.uint8
     assert [f.shape for f in frames] == [(12, 128, 128, 3)] * 2

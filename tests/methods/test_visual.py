@@ -1,0 +1,126 @@
+"""Image bases and Policy Decorator on pixels (real Adroit Pen frames, tiny budgets)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from bench.bases import train_base
+from bench.sweep import expand
+from bench.training import load_base, resolve
+from methods.base.frozen import load_model
+from methods.base.train import default_config
+from methods.base.vision import ImageEncoder, VisionConfig, VisualPolicy, random_shift
+from tasks.errors import BenchError
+from tasks.image_demos import image_demos, load_images
+from tasks.registry import get_task
+from tests.methods.test_online import _bench, _comparable, _logged_step
+from tests.tasks.test_image_obs import _record
+
+PEN = "adroit/Pen"
+
+
+def test_random_shift_crops_each_image_from_its_padded_copy_at_its_own_offset():
+    images = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).view(2, 3, 8, 8)
+    shifted = random_shift(images, 2, torch.Generator().manual_seed(0))
+    padded = torch.nn.functional.pad(images, (2, 2, 2, 2), mode="replicate")
+    dy, dx = torch.randint(0, 5, (2, 2, 1), generator=torch.Generator().manual_seed(0))
+    for b in range(2):
+        y, x = int(dy[b]), int(dx[b])
+        assert torch.equal(shifted[b], padded[b, :, y:y + 8, x:x + 8])
+    assert not torch.equal(shifted[0], images[0]) or not torch.equal(shifted[1], images[1])
+
+
+def test_the_encoder_sees_the_hand_joints_beside_the_image_and_pools_frames():
+    encoder = ImageEncoder(VisionConfig(features=8, pool=2), state_dim=45, proprio_dim=24).eval()
+    states, frames = torch.randn(3, 45), torch.randint(0, 256, (3, 128, 128, 3), dtype=torch.uint8)
+    out = encoder(states, frames)
+    assert out.shape == (3, 8 + 24) and encoder.out_dim == 32
+    assert torch.allclose(out[:, 8:], states[:, :24])  # z-scored with identity statistics
+    moved = states.clone()
+    moved[:, 24:] += 10  # the object and goal entries: seen only through the image
+    assert torch.equal(encoder(moved, frames), out)
+    with pytest.raises(BenchError, match="vision.state=proprio"):
+        ImageEncoder(VisionConfig(), state_dim=10, proprio_dim=None)
+
+
+@pytest.fixture(scope="module")
+def visual_base(tmp_path_factory):
+    """A Diffusion Policy image base trained for a few steps on two re-rendered Pen demos."""
+    tmp = tmp_path_factory.mktemp("visual")
+    dataset = load_images(image_demos(PEN, _record(tmp / "pen.npz", seeds=(10, 12)), range(5, 20), tmp / "cache"))
+    config = default_config("diffusion", "adroit", "quick", obs_mode="rgb")
+    config = replace(config, vision=replace(config.vision, features=16),
+                     optim=replace(config.optim, steps=200, batch_size=8, warmup=5),
+                     eval=replace(config.eval, every=200, episodes=1, final_episodes=1, envs=1),
+                     model=replace(config.model, down_dims=(16, 32), step_embed=16))
+    return train_base(get_task(PEN), dataset, config, tmp / "store", progress=False)
+
+
+def test_a_tiny_visual_diffusion_base_trains_and_reloads_as_its_encoder_and_policy(visual_base):
+    losses = [row["loss"] for row in _csv_rows(visual_base.run_dir / "train_log.csv")]
+    assert len(losses) == 2 and losses[-1] < losses[0]
+    model, stats, payload = load_model(visual_base.checkpoint, PEN)
+    assert isinstance(model, VisualPolicy) and payload["arch"] == "diffusion"
+    assert payload["vision"]["config"]["pool"] == 2 and model.encoder.out_dim == 16 + 24 == payload["obs_dim"]
+    assert np.allclose(model.encoder.state_mean.numpy(), stats.obs_mean[:24])
+    make_base, chunk, _ = load_base(get_task(PEN), "diffusion", visual_base.checkpoint, obs_mode="rgb")
+    assert chunk == 4 and make_base.encoder.out_dim == 40
+    frames = np.zeros((2, 128, 128, 3), np.uint8)
+    embedding = make_base.encoder(np.zeros((2, 45), np.float32), frames)
+    action = make_base(2, seed=0).act(torch.from_numpy(embedding))
+    assert action.shape == (2, 24) and torch.isfinite(action).all()
+    with pytest.raises(BenchError, match="sees camera frames .*--obs-mode rgb"):
+        load_base(get_task(PEN), "diffusion", visual_base.checkpoint)
+
+
+def _csv_rows(path):
+    import csv
+
+    with open(path) as f:
+        return [{k: float(v) for k, v in row.items() if v} for row in csv.DictReader(f)]
+
+
+def test_methods_that_cannot_take_images_refuse_before_any_work():
+    with pytest.raises(BenchError, match="rlpd cannot run on image observations .*those that can: .*policy_decorator"):
+        resolve(PEN, "rlpd", "mlp", overrides=["obs_mode=rgb"])
+    with pytest.raises(BenchError, match="unknown obs_mode .depth.. Valid: rgb, state"):
+        resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=depth"])
+    specs, skipped = expand("all", PEN, 1, base="diffusion", overrides=["obs_mode=rgb"])
+    assert {s.method for s in specs} == {"base", "policy_decorator", "residual_rl", "jsrl"}
+    assert any("sac_finetune" in name and "image observations" in why for name, why in skipped)
+
+
+def test_a_policy_decorator_image_run_killed_by_kill_9_resumes_exactly(visual_base, tmp_path):
+    tiny = ["sac.hidden=[32,32]", "sac.batch_size=32", "sac.learning_starts=60", "sac.training_freq=16",
+            "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=240",
+            "engine.checkpoint_every=160", "engine.log_every=80", "engine.threads=1", "method.H=200"]
+    common = ["train", PEN, "--method", "policy_decorator", "--base", "diffusion", "--obs-mode", "rgb",
+              "--base-ckpt", str(visual_base.checkpoint), "--steps", "480", *[x for o in tiny for x in ("--set", o)],
+              "--json"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    whole = tmp_path / "whole"
+    subprocess.run(_bench(*common, "--out", str(whole)), check=True, env=env, capture_output=True)
+    config = json.loads((whole / "config.json").read_text())["config"]
+    assert config["obs_mode"] == "rgb"
+    assert json.loads((whole / "run.json").read_text())["base_policy"]["encoder_dim"] == 40
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(_bench(*common, "--out", str(cut)), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while _logged_step(cut) <= 240 and time.time() < deadline:  # past the first checkpoint (160)
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (cut / "DONE").exists(), "killed before it finished"
+    subprocess.run(_bench(*common, "--out", str(cut)), check=True, env=env, capture_output=True)
+    assert json.loads((cut / "run.json").read_text())["resumes"] == 1
+    assert _comparable(cut) == _comparable(whole)
