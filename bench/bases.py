@@ -176,12 +176,11 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
             cached; demos whose replay leaves their record are left out, and said so).
     """
     from tasks.demos import data_dir
-    from tasks.registry import get_task, suite_module
+    from tasks.registry import get_task
 
     spec = get_task(task)
-    modes = getattr(suite_module(spec.suite), "OBS_MODES", ("state",))
-    if obs_mode not in modes:
-        raise BenchError(f"{spec.id}: --obs-mode {obs_mode} is not available; choose {', '.join(modes)}")
+    if obs_mode not in spec.obs_modes:
+        raise BenchError(f"{spec.id}: --obs-mode {obs_mode} is not available; choose {', '.join(spec.obs_modes)}")
     config = resolve_config(arch, spec, profile, overrides or [], seed, obs_mode)  # validate before any work
     demos = task_demos(spec, profile, demos_path, minari_id, num_demos, progress, file_hint)
     if not _generated(spec, demos_path, minari_id) and num_demos:

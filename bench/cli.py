@@ -40,15 +40,16 @@ def cmd_list(args) -> int:
         ok, reason = spec.availability()
         rows.append({"id": spec.id, "suite": spec.suite, "env_id": spec.env_id,
                      "control_mode": spec.control_mode, "obs_dim": spec.obs_dim,
-                     "act_dim": spec.act_dim, "horizon": spec.horizon, "available": ok,
+                     "act_dim": spec.act_dim, "horizon": spec.horizon, "obs_modes": list(spec.obs_modes),
+                     "available": ok,
                      "reason": reason, "demo_source": spec.demo_source,
                      "paper_base_success": spec.paper_base_success,
                      "notes": spec.notes})
     if args.json:
         _emit_json({"tasks": rows})
         return 0
-    header = ["id", "suite", "obs", "act", "horizon", "available", "reason"]
-    table = [[r["id"], r["suite"], str(r["obs_dim"]), str(r["act_dim"]), str(r["horizon"]),
+    header = ["id", "suite", "obs", "act", "horizon", "obs modes", "available", "reason"]
+    table = [[r["id"], r["suite"], str(r["obs_dim"]), str(r["act_dim"]), str(r["horizon"]), ",".join(r["obs_modes"]),
               "yes" if r["available"] else "no", r["reason"]] for r in rows]
     widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(header)]
     for row in [header, *table]:
@@ -79,9 +80,9 @@ def cmd_demos(args) -> int:
 
     seeds = _seed_range(args.replay_seeds)  # before any work
     if args.obs_mode != "state":
-        from tasks.registry import get_task, suite_module
+        from tasks.registry import get_task
 
-        modes = getattr(suite_module(get_task(args.task).suite), "OBS_MODES", ("state",))
+        modes = get_task(args.task).obs_modes
         if args.obs_mode not in modes:
             raise BenchError(f"{args.task}: --obs-mode {args.obs_mode} is not available; choose {', '.join(modes)}")
     result = obtain(args.task, num=args.num, from_path=args.from_path, minari_id=args.minari,

@@ -31,7 +31,7 @@ from methods.method import MethodContext, get_method, load_plugin, refusal
 from methods.ppo import PPOConfig
 from methods.sac import SACConfig
 from tasks.errors import BenchError, unknown_choice
-from tasks.registry import get_task, suite_module
+from tasks.registry import get_task
 
 OBS_MODES = ("state", "rgb")
 
@@ -134,9 +134,8 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, total_steps=total))
     if config.obs_mode not in OBS_MODES:
         raise unknown_choice("obs_mode", config.obs_mode, OBS_MODES)
-    modes = getattr(suite_module(spec.suite), "OBS_MODES", ("state",))
-    if config.obs_mode not in modes:
-        raise BenchError(f"{spec.id}: obs_mode {config.obs_mode} is not available; choose {', '.join(modes)}")
+    if config.obs_mode not in spec.obs_modes:
+        raise BenchError(f"{spec.id}: obs_mode {config.obs_mode} is not available; choose {', '.join(spec.obs_modes)}")
     if refusal(cls, base, config.backbone, config.obs_mode):
         raise BenchError(refusal(cls, base, config.backbone, config.obs_mode))
     if config.backbone == "ppo" and (config.sac.n_step > 1 or cls.relabels_episodes or config.method is not None

@@ -43,7 +43,6 @@ def check_available(spec: TaskSpec) -> tuple[bool, str]:
     return True, ""
 
 
-OBS_MODES = ("state", "rgb")
 IMAGE_SIZE = 128
 CAMERA = "vil_camera"
 CAMERAS = (CAMERA,)

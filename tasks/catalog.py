@@ -14,21 +14,25 @@ from tasks.registry import TaskSpec, register_task
 
 MANISKILL_HORIZON = 200
 PANDA_PROPRIO = 18  # the state starts with the Panda's 9 joint positions and 9 velocities
+WRIST_CAMERA = ("state", "rgb")  # tasks ManiSkill lets the Panda carry its wrist camera in
 
 register_task(TaskSpec(
     id="maniskill/StackCube", suite="maniskill", env_id="StackCube-v1", proprio_dim=PANDA_PROPRIO,
+    obs_modes=WRIST_CAMERA,
     control_mode="pd_ee_delta_pos", obs_dim=48, act_dim=4, horizon=MANISKILL_HORIZON,
     paper_obs_dim=55, demo_source="motion_planning", paper_num_demos=1000,
     paper_base_success={"bet": 0.71, "bet_modified": 0.67, "diffusion": 0.99, "mlp": 0.0},
 ))
 register_task(TaskSpec(
     id="maniskill/PegInsertionSide", suite="maniskill", env_id="PegInsertionSide-v1", proprio_dim=PANDA_PROPRIO,
+    obs_modes=WRIST_CAMERA,
     control_mode="pd_ee_delta_pose", obs_dim=43, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=50, demo_source="motion_planning", paper_num_demos=1000,
     paper_base_success={"bet": 0.15, "bet_modified": 0.13},
 ))
 register_task(TaskSpec(
     id="maniskill/TurnFaucet", suite="maniskill", env_id="TurnFaucet-v1", proprio_dim=PANDA_PROPRIO,
+    obs_modes=WRIST_CAMERA,
     control_mode="pd_ee_delta_pose", obs_dim=33, act_dim=7, horizon=MANISKILL_HORIZON,
     paper_obs_dim=43, demo_source="none", paper_num_demos=1000,
     paper_base_success={"bet": 0.41, "bet_modified": 0.35, "diffusion": 0.55, "mlp": 0.10},
@@ -74,6 +78,7 @@ ADROIT = [
 for name, obs_dim, act_dim, horizon, base, success_from_obs, proprio_dim in ADROIT:
     register_task(TaskSpec(
         id=f"adroit/{name}", suite="adroit", env_id=f"AdroitHand{name}-v1", proprio_dim=proprio_dim,
+        obs_modes=("state", "rgb"),
         obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, paper_obs_dim=obs_dim,
         demo_source="minari", minari_id=f"D4RL/{name.lower()}/human-v2", paper_num_demos=25,
         paper_base_success=base, success_from_obs=success_from_obs,
@@ -82,14 +87,14 @@ for name, obs_dim, act_dim, horizon, base, success_from_obs, proprio_dim in ADRO
 # Not in the paper: fast ManiSkill3 tasks with motion-planning demos and no asset download,
 # handy for quick CPU experiments. No paper hyperparameters exist for them.
 EXTRA = [
-    ("PickCube", "pd_ee_delta_pos", 42, 4),
-    ("PushCube", "pd_ee_delta_pos", 35, 4),
-    ("PlugCharger", "pd_ee_delta_pose", 46, 7),
-    ("LiftPegUpright", "pd_ee_delta_pose", 32, 7),
+    ("PickCube", "pd_ee_delta_pos", 42, 4, ("state",)),
+    ("PushCube", "pd_ee_delta_pos", 35, 4, ("state",)),
+    ("PlugCharger", "pd_ee_delta_pose", 46, 7, WRIST_CAMERA),
+    ("LiftPegUpright", "pd_ee_delta_pose", 32, 7, ("state",)),
 ]
-for name, control_mode, obs_dim, act_dim in EXTRA:
+for name, control_mode, obs_dim, act_dim, obs_modes in EXTRA:
     register_task(TaskSpec(
         id=f"maniskill/{name}", suite="maniskill", env_id=f"{name}-v1", control_mode=control_mode,
         obs_dim=obs_dim, act_dim=act_dim, horizon=MANISKILL_HORIZON, proprio_dim=PANDA_PROPRIO,
-        demo_source="motion_planning", notes="extra task, not in the paper",
+        obs_modes=obs_modes, demo_source="motion_planning", notes="extra task, not in the paper",
     ))

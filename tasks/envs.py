@@ -104,7 +104,7 @@ class TaskEnv(gym.Env):
         self.horizon = self.task.horizon
         self.terminate_on_success = terminate_on_success
         self.suite = suite_module(self.task.suite)
-        modes = getattr(self.suite, "OBS_MODES", ("state",))
+        modes = self.task.obs_modes
         if obs_mode not in modes:
             raise BenchError(f"{self.task.id}: obs_mode {obs_mode!r} is not available; choose {', '.join(modes)}")
         self.obs_mode = obs_mode

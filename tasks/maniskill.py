@@ -72,8 +72,7 @@ def check_available(spec: TaskSpec) -> tuple[bool, str]:
     return True, ""
 
 
-OBS_MODES = ("state", "rgb")
-# ``rgb``: the paper's TurnFaucet camera setting, 64x64 frames from the base camera and the hand
+# ``rgb`` (the tasks whose spec lists it): the paper's TurnFaucet camera setting, 64x64 frames from the base camera and the hand
 # camera (the Panda with its wrist camera, ``panda_wristcam``: the same arm, joints and state),
 # side by side in one (64, 128, 3) frame. RGB only (the paper's is RGBD).
 CAMERAS = ("base_camera", "hand_camera")

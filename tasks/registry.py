@@ -30,6 +30,8 @@ class TaskSpec:
         act_dim: action size; actions live in [-1, 1]^act_dim.
         proprio_dim: how many leading entries of the state are the robot's own joints (what an
             image policy gets beside its camera); None if the state does not start with them.
+        obs_modes: the observation modes its env offers (``state``; ``rgb`` where the suite
+            renders the task's cameras: ``tasks.envs.TaskEnv``).
         horizon: episode length limit in simulator steps (the paper's, appendix ``tab:tasks``).
         success_signal: how success is read, documented for users.
         success_from_obs: the env's success test read off observations ((N, D) -> (N,) bool), for
@@ -54,6 +56,7 @@ class TaskSpec:
     act_dim: int
     horizon: int
     proprio_dim: int | None = None
+    obs_modes: tuple[str, ...] = ("state",)
     control_mode: str | None = None
     success_signal: str = 'info["success"] at the step'
     success_from_obs: Callable[[np.ndarray], np.ndarray] | None = None

@@ -92,6 +92,8 @@ def _csv_rows(path):
 def test_methods_that_cannot_take_images_refuse_before_any_work():
     with pytest.raises(BenchError, match="rlpd cannot run on image observations .*those that can: .*policy_decorator"):
         resolve(PEN, "rlpd", "mlp", overrides=["obs_mode=rgb"])
+    with pytest.raises(BenchError, match="maniskill/PushCube: obs_mode rgb is not available; choose state$"):
+        resolve("maniskill/PushCube", "policy_decorator", "diffusion", overrides=["obs_mode=rgb"])  # no wrist camera
     with pytest.raises(BenchError, match="unknown obs_mode .depth.. Valid: rgb, state"):
         resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=depth"])
     specs, skipped = expand("all", PEN, 1, base="diffusion", overrides=["obs_mode=rgb"])
