@@ -1,8 +1,10 @@
 """State demonstrations re-rendered as image demonstrations (``obs_mode=rgb``).
 
-A demo that started from a seeded reset of the task's env is replayed there: its seed is found
-by matching its first observation against the resets of a seed range (the Adroit expert demos
-in shared/ were rolled out from seeds 10000 on) and its actions are stepped open-loop. MuJoCo
+A demo that started from a seeded reset of the task's env is replayed there: its seed is the one
+it records (ManiSkill's generated demos), or found by matching its first observation against the
+resets of a seed range (the Adroit expert demos in shared/ were rolled out from seeds 10000 on),
+and its actions are stepped open-loop in the env's image mode. ManiSkill's CPU simulation
+replays exactly (drift 0, tested on StackCube). MuJoCo
 is deterministic, but the recorded actions are float32 roundings of the expert's, so a replay
 drifts (Pen: 0.007 by step 92 of 200); the image demo therefore keeps the replayed states beside
 their frames (consistent with each other, and with what the env does with these actions), its

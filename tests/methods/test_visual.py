@@ -50,6 +50,11 @@ def test_the_encoder_sees_the_hand_joints_beside_the_image_and_pools_frames():
     assert torch.equal(encoder(moved, frames), out)
     with pytest.raises(BenchError, match="vision.state=proprio"):
         ImageEncoder(VisionConfig(), state_dim=10, proprio_dim=None)
+    two = ImageEncoder(VisionConfig(encoder="resnet18", features=8, state="none"), 45, 24, cameras=2).eval()
+    pair = torch.randint(0, 256, (2, 64, 128, 3), dtype=torch.uint8)  # ManiSkill's two cameras side by side
+    assert two(torch.zeros(2, 45), pair).shape == (2, 8) and two.cnn.net[0].in_channels == 6
+    swapped = torch.cat([pair[:, :, 64:], pair[:, :, :64]], dim=2)
+    assert not torch.allclose(two(torch.zeros(2, 45), swapped), two(torch.zeros(2, 45), pair))
 
 
 @pytest.fixture(scope="module")

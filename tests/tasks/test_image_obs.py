@@ -56,21 +56,37 @@ def test_a_mode_a_suite_lacks_is_refused_in_one_line():
         make_env("adroit/Pen", obs_mode="depth")
 
 
-def _record(path, seeds, steps=12):
-    """Two short Pen episodes from seeded resets, random actions, saved as a state demo file."""
-    env, rng = make_env("adroit/Pen", terminate_on_success=False), np.random.default_rng(0)
+def _record(path, seeds, steps=12, task="adroit/Pen", keep_seeds=False):
+    """Short episodes from seeded resets, random actions, saved as a state demo file (with each
+    episode's seed if ``keep_seeds``, as ManiSkill's demos record it)."""
+    env, rng = make_env(task, terminate_on_success=False), np.random.default_rng(0)
     obs, act, lengths = [], [], []
     for seed in seeds:
         o, _ = env.reset(seed=seed)
         for _ in range(steps):
-            a = rng.uniform(-1, 1, 24).astype(np.float32)
+            a = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
             obs.append(o)
             act.append(a)
             o, *_ = env.step(a)
         lengths.append(steps)
+    env.close()
+    extra = {"seeds": np.array(seeds)} if keep_seeds else {}
     np.savez(path, observations=np.array(obs), actions=np.array(act), episode_lengths=np.array(lengths),
-             meta=json.dumps({"source": "test"}))
+             meta=json.dumps({"source": "test"}), **extra)
     return DemoDataset.load(path)
+
+
+def test_maniskill_demos_rerender_from_their_recorded_seeds_exactly(tmp_path):
+    dataset = _record(tmp_path / "stack.npz", seeds=(7, 9), steps=4, task="maniskill/StackCube", keep_seeds=True)
+    rendered = load_images(image_demos("maniskill/StackCube", dataset, seeds=[], cache=tmp_path / "cache"))
+    assert rendered.meta["max_drift"] == 0.0 and [e.seed for e in rendered.episodes] == [7, 9]
+    assert [e.images.shape for e in rendered.episodes] == [(4, 64, 128, 3)] * 2
+    env = make_env("maniskill/StackCube", terminate_on_success=False, obs_mode="rgb")
+    first, _ = env.reset(seed=9)
+    after, *_ = env.step(dataset.episodes[1].actions[0])
+    assert np.array_equal(rendered.episodes[1].images[0], first["rgb"])
+    assert np.array_equal(rendered.episodes[1].images[1], after["rgb"])
+    env.close()
 
 
 def test_state_demos_rerender_to_the_frames_of_their_replay_and_are_cached(tmp_path):
