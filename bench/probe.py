@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import torch
 
 from methods.base.frozen import FrozenPolicy, load_model, resolve_rollout_mode
+from methods.base.vision import VisualPolicy, acting_parts
 from methods.evaluation import evaluate
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError
@@ -64,13 +65,15 @@ def probe_base(task: str, arch: str | None, checkpoint: str | os.PathLike,
     model, stats, payload = load_model(checkpoint, spec.id)
     if arch is not None and payload["arch"] != arch:
         raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not {arch}")
-    if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
-        raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
+    state_dim = model.encoder.state_dim if isinstance(model, VisualPolicy) else model.obs_dim
+    if (state_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
+        raise BenchError(f"base checkpoint {checkpoint} has dims {(state_dim, model.act_dim)}, "
                          f"the task {(spec.obs_dim, spec.act_dim)}")
+    model, stats, encoder = acting_parts(model, stats)  # an image base acts on its camera
     mode = resolve_rollout_mode(model, payload, rollout_mode)
     conditions = [("none", 0.0)] + [("noise", float(s)) for s in noise if s > 0]
     conditions += [("offset", sign * float(s)) for s in offsets if s > 0 for sign in (1, -1)]
-    env = make_vec_env(spec, num_envs, seed)
+    env = make_vec_env(spec, num_envs, seed, obs_mode="state" if encoder is None else "rgb", encoder=encoder)
     space = env.envs[0].action_space
     low, high = torch.as_tensor(space.low).float(), torch.as_tensor(space.high).float()
     rows = []

@@ -104,7 +104,8 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
         checkpoint = stored.get("base_checkpoint")
         if not checkpoint or not Path(checkpoint).exists():
             raise BenchError(f"{run_dir}: its base checkpoint is not on this machine ({checkpoint})")
-        make_base, chunk, _ = load_base(get_task(resolved.task), resolved.base, checkpoint, resolved.base_rollout)
+        make_base, chunk, _ = load_base(get_task(resolved.task), resolved.base, checkpoint, resolved.base_rollout,
+                                        resolved.obs_mode)
     demos = None
     if stored.get("demos"):
         from bench.bases import task_demos

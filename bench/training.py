@@ -447,21 +447,17 @@ class BaseFactory:
 def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None, obs_mode: str = "state"):
     """(make_base, chunk, info) for a base checkpoint of ``spec`` (``make_base``: a ``BaseFactory``)."""
     from methods.base.frozen import load_model, resolve_rollout_mode
-    from methods.base.vision import FrameEncoder, VisualPolicy, embedding_stats
+    from methods.base.vision import VisualPolicy, acting_parts
 
     model, stats, payload = load_model(checkpoint, spec.id)
     if payload["arch"] != arch:
         raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not --base {arch}")
-    encoder = None
     if isinstance(model, VisualPolicy) != (obs_mode == "rgb"):
         sees = "camera frames (an image base): run it with --obs-mode rgb" if isinstance(model, VisualPolicy) else \
             "states: --obs-mode rgb needs a base trained with `bench train-base ... --obs-mode rgb`"
         raise BenchError(f"base checkpoint {checkpoint} sees {sees}")
-    if isinstance(model, VisualPolicy):
-        state_dim, encoder = model.encoder.state_dim, FrameEncoder(model.encoder)
-        model, stats = model.policy, embedding_stats(stats, encoder.out_dim)
-    else:
-        state_dim = model.obs_dim
+    state_dim = model.encoder.state_dim if isinstance(model, VisualPolicy) else model.obs_dim
+    model, stats, encoder = acting_parts(model, stats)
     mode = resolve_rollout_mode(model, payload, rollout_mode)
     if (state_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
         raise BenchError(f"base checkpoint {checkpoint} has dims {(state_dim, model.act_dim)}, "

@@ -297,6 +297,9 @@ def load_frozen_policy(path: str | os.PathLike, num_envs: int, task_id: str | No
     """Load a checkpoint as a ``FrozenPolicy``; ``expect_dims`` = (obs_dim, act_dim) of the env;
     ``rollout_mode`` None acts in the checkpoint's preferred mode."""
     model, stats, payload = load_model(path, task_id)
+    if isinstance(model, VisualPolicy):
+        raise BenchError(f"checkpoint {Path(path).name} is an image base: it acts on the embeddings of its encoder "
+                         "(bench.training.load_base with obs_mode='rgb')")
     if expect_dims is not None and (model.obs_dim, model.act_dim) != tuple(expect_dims):
         raise BenchError(f"checkpoint {Path(path).name} has obs/action dims {(model.obs_dim, model.act_dim)}, "
                          f"the env has {tuple(expect_dims)}")

@@ -21,7 +21,7 @@ import torch
 
 from methods.base.frozen import FrozenPolicy, Normalizer, check_rollout_mode
 from methods.base.models import BaseModel, WindowSpec, get_arch
-from methods.base.vision import FrameEncoder, ImageEncoder, VisionConfig, VisualPolicy, embedding_stats
+from methods.base.vision import FrameEncoder, ImageEncoder, VisionConfig, VisualPolicy, acting_parts
 from methods.config import apply_overrides
 from methods.evaluation import evaluate
 from tasks.dataset import DemoDataset, NormStats
@@ -314,10 +314,10 @@ def training_stats(dataset: DemoDataset, optim: OptimConfig) -> NormStats:
 
 
 def _evaluate(model: BaseModel, stats: NormStats, env, episodes: int, seed: int, mode: str = "eval") -> dict:
-    if isinstance(model, VisualPolicy):  # the encoder at the env boundary, the policy on its embeddings
-        env.encoder = FrameEncoder(copy.deepcopy(model.encoder))
-        model, stats = model.policy, embedding_stats(stats, model.encoder.out_dim)
-    policy = FrozenPolicy(copy.deepcopy(model), stats, env.num_envs, seed=seed, rollout_mode=mode)
+    model, stats, encoder = acting_parts(copy.deepcopy(model), stats)
+    if encoder is not None:  # an image base: its encoder at the env boundary, its policy on embeddings
+        env.encoder = encoder
+    policy = FrozenPolicy(model, stats, env.num_envs, seed=seed, rollout_mode=mode)
     return evaluate(env, policy.act, policy.reset, episodes, seed).metrics()
 
 

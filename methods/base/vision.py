@@ -172,7 +172,7 @@ class VisualPolicy(nn.Module):
     def __init__(self, policy: nn.Module, encoder: ImageEncoder):
         super().__init__()
         self.policy, self.encoder = policy, encoder
-        self.arch_name, self.window = policy.arch_name, policy.window
+        self.arch_name, self.window, self.act_dim = policy.arch_name, policy.window, policy.act_dim
 
     def describe(self) -> dict:
         """What a checkpoint records to rebuild the encoder (``methods.base.frozen``)."""
@@ -214,3 +214,13 @@ def embedding_stats(stats: NormStats, dim: int) -> NormStats:
     """The statistics the frozen base acts with on embeddings: identity on the observations (the
     encoder z-scores its state inputs itself), the dataset's action ranges."""
     return replace(stats, obs_mean=np.zeros(dim, np.float32), obs_std=np.ones(dim, np.float32))
+
+
+def acting_parts(model: nn.Module, stats: NormStats):
+    """(model, statistics, encoder) a base acts with: an image base as its policy on embeddings
+    and its encoder frozen in place (a ``FrameEncoder``, for the envs); a state base as it is,
+    with no encoder."""
+    if not isinstance(model, VisualPolicy):
+        return model, stats, None
+    return model.policy, embedding_stats(stats, model.encoder.out_dim), FrameEncoder(model.encoder)
+

@@ -16,7 +16,8 @@ import torch
 from bench.bases import train_base
 from bench.sweep import expand
 from bench.training import load_base, resolve
-from methods.base.frozen import load_model
+from bench.probe import probe_base
+from methods.base.frozen import load_frozen_policy, load_model
 from methods.base.train import default_config
 from methods.base.vision import ImageEncoder, VisionConfig, VisualPolicy, random_shift
 from tasks.errors import BenchError
@@ -85,6 +86,10 @@ def test_a_tiny_visual_diffusion_base_trains_and_reloads_as_its_encoder_and_poli
     assert action.shape == (2, 24) and torch.isfinite(action).all()
     with pytest.raises(BenchError, match="sees camera frames .*--obs-mode rgb"):
         load_base(get_task(PEN), "diffusion", visual_base.checkpoint)
+    with pytest.raises(BenchError, match="is an image base"):
+        load_frozen_policy(visual_base.checkpoint, 1)
+    rows = probe_base(PEN, "diffusion", visual_base.checkpoint, noise=[], offsets=[], episodes=1, num_envs=1)
+    assert [r["perturbation"] for r in rows] == ["none"] and 0 <= rows[0]["success"] <= 1
 
 
 def _csv_rows(path):
