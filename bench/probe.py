@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 
 from methods.base.frozen import FrozenPolicy, load_model, resolve_rollout_mode
-from methods.base.vision import VisualPolicy, acting_parts
+from methods.base.vision import acting_parts
 from methods.evaluation import evaluate
 from tasks.envs import make_vec_env
 from tasks.errors import BenchError
@@ -65,9 +65,8 @@ def probe_base(task: str, arch: str | None, checkpoint: str | os.PathLike,
     model, stats, payload = load_model(checkpoint, spec.id)
     if arch is not None and payload["arch"] != arch:
         raise BenchError(f"base checkpoint {checkpoint} is a {payload['arch']}, not {arch}")
-    state_dim = model.encoder.state_dim if isinstance(model, VisualPolicy) else model.obs_dim
-    if (state_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
-        raise BenchError(f"base checkpoint {checkpoint} has dims {(state_dim, model.act_dim)}, "
+    if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
+        raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
                          f"the task {(spec.obs_dim, spec.act_dim)}")
     model, stats, encoder = acting_parts(model, stats)  # an image base acts on its camera
     mode = resolve_rollout_mode(model, payload, rollout_mode)

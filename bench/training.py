@@ -456,11 +456,10 @@ def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None, obs_
         sees = "camera frames (an image base): run it with --obs-mode rgb" if isinstance(model, VisualPolicy) else \
             "states: --obs-mode rgb needs a base trained with `bench train-base ... --obs-mode rgb`"
         raise BenchError(f"base checkpoint {checkpoint} sees {sees}")
-    state_dim = model.encoder.state_dim if isinstance(model, VisualPolicy) else model.obs_dim
+    if (model.obs_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
+        raise BenchError(f"base checkpoint {checkpoint} has dims {(model.obs_dim, model.act_dim)}, "
+                         f"the task {(spec.obs_dim, spec.act_dim)}")
     model, stats, encoder = acting_parts(model, stats)
     mode = resolve_rollout_mode(model, payload, rollout_mode)
-    if (state_dim, model.act_dim) != (spec.obs_dim, spec.act_dim):
-        raise BenchError(f"base checkpoint {checkpoint} has dims {(state_dim, model.act_dim)}, "
-                         f"the task {(spec.obs_dim, spec.act_dim)}")
     info = {"checkpoint": str(checkpoint), "arch": payload["arch"], "rollout_mode": mode}
     return BaseFactory(model, stats, spec.id, mode, encoder), model.act_horizon, info

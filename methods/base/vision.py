@@ -173,6 +173,7 @@ class VisualPolicy(nn.Module):
         super().__init__()
         self.policy, self.encoder = policy, encoder
         self.arch_name, self.window, self.act_dim = policy.arch_name, policy.window, policy.act_dim
+        self.obs_dim = encoder.state_dim  # the task's state, beside the frames (the policy's own input is wider)
 
     def describe(self) -> dict:
         """What a checkpoint records to rebuild the encoder (``methods.base.frozen``)."""

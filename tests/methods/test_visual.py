@@ -107,7 +107,9 @@ def test_methods_that_cannot_take_images_refuse_before_any_work():
     with pytest.raises(BenchError, match="unknown obs_mode .depth.. Valid: rgb, state"):
         resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=depth"])
     specs, skipped = expand("all", PEN, 1, base="diffusion", overrides=["obs_mode=rgb"])
-    assert {s.method for s in specs} == {"base", "policy_decorator", "residual_rl", "jsrl"}
+    methods = {s.method for s in specs}  # (plus any plugin an earlier test registered in this process)
+    assert {"base", "policy_decorator", "residual_rl", "jsrl"} <= methods
+    assert not methods & {"sac", "sac_finetune", "rlpd", "calql", "rot", "fish", "dipo", "ppo_finetune"}
     assert any("sac_finetune" in name and "image observations" in why for name, why in skipped)
 
 
