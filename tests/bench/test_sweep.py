@@ -434,6 +434,19 @@ def test_runs_of_two_sweeps_that_share_keys_but_not_configs_never_share_a_row(tm
     assert list(one.variant) == ["bet"] and list(one.seeds) == [2]
 
 
+def test_a_run_recorded_before_an_option_existed_shares_a_row_with_one_at_its_default(tmp_path, capsys):
+    steps = np.array([0, 100, 200])
+    for seed, extra in ((0, {}), (1, {"obs_mode": "state"})):  # obs_mode came later; "state" is its default
+        run = tmp_path / "adroit/Door/policy_decorator/bet" / f"seed={seed}"
+        write_run(run, "adroit/Door", "policy_decorator", seed, np.array([0.4, 0.6, 0.8]), steps)
+        config = json.loads((run / "config.json").read_text())
+        config["config"].update(method_name="policy_decorator", seed=seed, **extra)
+        (run / "config.json").write_text(json.dumps(config))
+    frame = summary(load_results(tmp_path))
+    assert list(frame.variant) == ["bet"] and list(frame.seeds) == [2]
+    assert "different configs" not in capsys.readouterr().err
+
+
 def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_path):
     from bench.tables import render_timing, timing
 
