@@ -429,6 +429,14 @@ def _base_factory(spec, config: RunConfig, checkpoint, demos, progress):
     return make_base, chunk, {**loaded, **info}
 
 
+def file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 class BaseFactory:
     """``(num_envs, seed) -> FrozenPolicy`` of one loaded base; ``encoder``: an image base's
     frozen ``FrameEncoder`` (the envs turn frames into its embeddings), None for a state base."""
@@ -461,5 +469,7 @@ def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None, obs_
                          f"the task {(spec.obs_dim, spec.act_dim)}")
     model, stats, encoder = acting_parts(model, stats)
     mode = resolve_rollout_mode(model, payload, rollout_mode)
-    info = {"checkpoint": str(checkpoint), "arch": payload["arch"], "rollout_mode": mode}
+    # the weights' digest: the same recipe retrained on another CPU gives other floats at the same path
+    info = {"checkpoint": str(checkpoint), "sha256": file_sha256(checkpoint), "arch": payload["arch"],
+            "rollout_mode": mode}
     return BaseFactory(model, stats, spec.id, mode, encoder), model.act_horizon, info

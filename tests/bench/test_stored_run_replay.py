@@ -1,12 +1,15 @@
 """Engine changes keep the committed study's numbers: the start of a stored Policy Decorator run
 (results/pen_comparison), replayed from its own config.json and base checkpoint, logs exactly
 the rows the stored run logged. Floats depend on the CPU, so the replay runs only on the CPU
-model and torch build that produced the run, with its base checkpoint on disk; elsewhere it
-says why it is skipped."""
+model and torch build that produced the run, and only with the very base it ran on (its
+run.json records the checkpoint's sha256; the study's bases are committed beside it, since the
+same recipe retrained on another machine gives other weights); elsewhere it says why it is
+skipped."""
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import subprocess
 import sys
@@ -17,7 +20,7 @@ import pytest
 from bench.training import cpu_model, stored_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
-STORED = ROOT / "results" / "pen_comparison" / "adroit" / "Pen" / "policy_decorator" / "mlp" / "seed=0"
+STUDY = ROOT / "results" / "pen_comparison"
 REPLAY_STEPS = 4000  # two training-log rows, the first 2000 with updates
 
 
@@ -28,30 +31,47 @@ def _rows(path: Path, upto: int) -> list[tuple]:
                 if int(r["env_step"]) <= upto and r["key"] != "sps" and not r["key"].endswith("_seconds")]
 
 
+def _stored_run() -> Path | None:
+    """The first finished Policy Decorator run of the study that records its base's digest."""
+    for run_dir in sorted((STUDY / "adroit" / "Pen" / "policy_decorator" / "mlp").glob("seed=*")):
+        if (run_dir / "DONE").exists() and json.loads((run_dir / "run.json").read_text())["base_policy"].get("sha256"):
+            return run_dir
+    return None
+
+
+def _base_checkpoint(recorded: str, digest: str) -> Path | None:
+    """Where the stored run's base is on this machine: its recorded path or the study's copy."""
+    for path in (Path(recorded), *sorted((STUDY / "bases").glob("*.pt"))):
+        if path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == digest:
+            return path
+    return None
+
+
 @pytest.mark.slow
 def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
-    if not (STORED / "DONE").exists():
-        pytest.skip(f"no finished stored run at {STORED}")
-    run = json.loads((STORED / "run.json").read_text())
-    config = json.loads((STORED / "config.json").read_text())["config"]
-    checkpoint = Path(run["base_policy"]["checkpoint"])
+    stored_dir = _stored_run()
+    if stored_dir is None:
+        pytest.skip(f"no finished stored run under {STUDY} records its base checkpoint's digest")
+    run = json.loads((stored_dir / "run.json").read_text())
+    config = json.loads((stored_dir / "config.json").read_text())["config"]
     provenance = run["provenance"]
     import torch
 
     if provenance["cpu"] != cpu_model() or provenance["packages"]["torch"] != torch.__version__:
         pytest.skip(f"the stored run's floats are {provenance['cpu']} / torch {provenance['packages']['torch']}'s; "
                     f"this is {cpu_model()} / torch {torch.__version__}")
-    if not checkpoint.exists():
-        pytest.skip(f"the stored run's base checkpoint is not on this machine: {checkpoint}")
+    checkpoint = _base_checkpoint(run["base_policy"]["checkpoint"], run["base_policy"]["sha256"])
+    if checkpoint is None:
+        pytest.skip(f"the stored run's base (sha256 {run['base_policy']['sha256'][:12]}) is not on this machine")
     command = [sys.executable, "-m", "bench.cli", "train", config["task"], "--method", config["method_name"],
                "--base", config["base"], "--base-ckpt", str(checkpoint), "--seed", str(config["seed"]),
                "--profile", run["profile"], "--steps", str(REPLAY_STEPS), "--out", str(tmp_path / "replay"),
                *[arg for item in stored_overrides(config, skip=("engine.total_steps",)) for arg in ("--set", item)]]
     done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
-    stored = _rows(STORED / "train.csv", REPLAY_STEPS)
+    stored = _rows(stored_dir / "train.csv", REPLAY_STEPS)
     assert len(stored) > 10 and _rows(tmp_path / "replay" / "train.csv", REPLAY_STEPS) == stored
-    with open(STORED / "eval.csv") as f:
+    with open(stored_dir / "eval.csv") as f:
         stored_step0 = next(csv.DictReader(f))
     with open(tmp_path / "replay" / "eval.csv") as f:
         replayed_step0 = next(csv.DictReader(f))
