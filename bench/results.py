@@ -76,7 +76,8 @@ def config_hash(stored: dict) -> str | None:
     config.get("engine", {}).pop("total_steps", None)
     if config.get("backbone", "sac") == "sac":
         config.pop("ppo", None)  # the settings of a core the run does not use
-    for key, default in (("backbone", "sac"), ("base_rollout", None), ("obs_mode", "state")):  # added later
+    for key, default in (("backbone", "sac"), ("base_rollout", None), ("obs_mode", "state"),
+                         ("rl_encoder", "frozen")):  # added later
         if config.get(key, default) == default:
             config.pop(key, None)
     for name, defaults in _section_defaults(config.get("method_name")).items():

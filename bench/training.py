@@ -9,6 +9,7 @@ directory is refused, and a directory another live process writes is refused.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import importlib.metadata
@@ -34,6 +35,7 @@ from tasks.errors import BenchError, unknown_choice
 from tasks.registry import get_task
 
 OBS_MODES = ("state", "rgb")
+RL_ENCODERS = ("frozen", "drq", "drq_base")
 
 PACKAGES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "mani-skill", "sapien",
             "stable-baselines3", "peft", "bench")
@@ -67,6 +69,12 @@ class RunConfig:
             discount is ``sac.gamma``).
         obs_mode: ``state``, or ``rgb``: the envs render, an image base's frozen encoder turns each
             frame (with the robot's joints) into the embedding every network and buffer sees.
+        rl_encoder: with ``obs_mode=rgb``, what the actor and critics see: ``frozen``, the base's
+            frozen embedding (the authors' setting, an embedding replay buffer); ``drq``, their own
+            image encoder (the base encoder's architecture, fresh weights) trained by the critic
+            loss on randomly shifted frames from an image replay buffer (uint8), the actor reading
+            its features detached, as DrQ-v2; ``drq_base``, the same starting from the base
+            encoder's weights.
     """
 
     task: str
@@ -77,6 +85,7 @@ class RunConfig:
     base_rollout: str | None = None
     backbone: str = "sac"
     obs_mode: str = "state"
+    rl_encoder: str = "frozen"
     engine: EngineConfig = field(default_factory=EngineConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -99,7 +108,7 @@ def stored_overrides(config: dict, skip: tuple[str, ...] = ()) -> list[str]:
                 continue
             text = json.dumps(value) if isinstance(value, (list, dict)) else "null" if value is None else str(value)
             out.append(f"{section}.{key}={text}")
-    for key in ("backbone", "base_rollout", "obs_mode"):
+    for key in ("backbone", "base_rollout", "obs_mode", "rl_encoder"):
         if config.get(key) is not None and key not in skip:
             out.append(f"{key}={config[key]}")
     return out
@@ -136,6 +145,11 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
         raise unknown_choice("obs_mode", config.obs_mode, OBS_MODES)
     if config.obs_mode not in spec.obs_modes:
         raise BenchError(f"{spec.id}: obs_mode {config.obs_mode} is not available; choose {', '.join(spec.obs_modes)}")
+    if config.rl_encoder not in RL_ENCODERS:
+        raise unknown_choice("rl_encoder", config.rl_encoder, RL_ENCODERS)
+    if config.rl_encoder != "frozen" and (config.obs_mode != "rgb" or config.backbone != "sac"):
+        raise BenchError(f"rl_encoder={config.rl_encoder} trains an image encoder in the SAC update: it needs "
+                         f"obs_mode=rgb and backbone=sac (this run: {config.obs_mode}, {config.backbone})")
     if refusal(cls, base, config.backbone, config.obs_mode):
         raise BenchError(refusal(cls, base, config.backbone, config.obs_mode))
     if config.backbone == "ppo" and (config.sac.n_step > 1 or cls.relabels_episodes or config.method is not None
@@ -375,6 +389,9 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
     spec, cls = get_task(config.task), get_method(config.method_name)
     torch.manual_seed(config.seed)
     encoder = getattr(make_base, "encoder", None)  # an image base's, at the env boundary
+    obs_encoder = None
+    if config.rl_encoder != "frozen" and cls.learns:  # raw frames to the base and to the networks' own encoder
+        make_base, encoder, obs_encoder = _raw_frames(spec, make_base, config.rl_encoder)
     ctx = MethodContext(spec=spec, num_envs=config.engine.num_envs, eval_envs=config.engine.eval_envs,
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
                         generator=torch.Generator().manual_seed(config.seed + 2), demos=demos,
@@ -387,11 +404,25 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
         return Engine(config.engine, config.sac, method, train_env, eval_env, store, config.seed,
                       progress=progress, label=f"{config.task} {config.method_name} seed={config.seed}",
                       tensorboard=_tensorboard(tensorboard_dir),
-                      ppo=config.ppo if config.backbone == "ppo" else None)
+                      ppo=config.ppo if config.backbone == "ppo" else None, obs_encoder=obs_encoder)
     except BaseException:
         for env in {id(train_env): train_env, id(eval_env): eval_env}.values():
             env.close()
         raise
+
+
+def _raw_frames(spec, make_base: BaseFactory, rl_encoder: str):
+    """(base factory reading raw rows, the envs' ``RawFrames``, a builder of the networks' own
+    encoder) for ``rl_encoder=drq``/``drq_base``."""
+    from methods.base.vision import RawFrames, trainable_encoder
+    from tasks.registry import suite_module
+
+    raw = RawFrames(spec.obs_dim, suite_module(spec.suite).IMAGE_SHAPE)
+    reading = copy.copy(make_base)
+    reading.raw = raw
+    base_encoder = make_base.encoder.module
+    init = "base" if rl_encoder == "drq_base" else "scratch"
+    return reading, raw, lambda: trainable_encoder(base_encoder, raw, init)
 
 
 def _tensorboard(folder: Path | None):
@@ -439,17 +470,22 @@ def file_sha256(path) -> str:
 
 class BaseFactory:
     """``(num_envs, seed) -> FrozenPolicy`` of one loaded base; ``encoder``: an image base's
-    frozen ``FrameEncoder`` (the envs turn frames into its embeddings), None for a state base."""
+    frozen ``FrameEncoder`` (the envs turn frames into its embeddings), None for a state base.
+    ``raw``: the envs hand over ``RawFrames`` rows instead (``rl_encoder=drq``), which the
+    policies encode themselves."""
 
     def __init__(self, model, stats, task_id: str, rollout_mode: str, encoder=None):
         self.model, self.stats, self.task_id, self.rollout_mode = model, stats, task_id, rollout_mode
         self.encoder = encoder
+        self.raw = None
 
     def __call__(self, num_envs: int, seed: int):
         from methods.base.frozen import FrozenPolicy
+        from methods.base.vision import PixelEncoder
 
+        obs_encoder = None if self.raw is None else PixelEncoder(self.encoder.module, self.raw)
         return FrozenPolicy(self.model, self.stats, num_envs, seed=seed, task_id=self.task_id,
-                            rollout_mode=self.rollout_mode)
+                            rollout_mode=self.rollout_mode, obs_encoder=obs_encoder)
 
 
 def load_base(spec, arch: str, checkpoint, rollout_mode: str | None = None, obs_mode: str = "state"):

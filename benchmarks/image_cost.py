@@ -1,6 +1,7 @@
-"""What image observations cost: the same Policy Decorator run on state and on rgb observations,
-one after the other on one machine, and where an rgb env step's time goes (simulation,
-rendering, the frozen encoder).
+"""What image observations cost: the same Policy Decorator run on state and on rgb observations
+(the networks on the base's frozen embedding, and with their own DrQ encoder on image replay:
+``rl_encoder=drq``), one after the other on one machine, and where an rgb env step's time goes
+(simulation, rendering, the frozen encoder).
 
     python benchmarks/image_cost.py --task adroit/Pen --state-base S.pt --rgb-base R.pt --steps 2000
 
@@ -23,9 +24,9 @@ from tasks.envs import make_env
 from tasks.registry import get_task
 
 
-def _run(task, base_ckpt, obs_mode, steps, arch) -> float:
+def _run(task, base_ckpt, obs_mode, steps, arch, extra=()) -> float:
     overrides = ["engine.threads=1", f"engine.eval_every={steps}", "engine.eval_episodes=4",
-                 "sac.learning_starts=500", f"engine.checkpoint_every={steps}", f"obs_mode={obs_mode}"]
+                 "sac.learning_starts=500", f"engine.checkpoint_every={steps}", f"obs_mode={obs_mode}", *extra]
     with tempfile.TemporaryDirectory() as out:
         summary = train_online(task, "policy_decorator", base=arch, steps=steps, overrides=overrides, out=out,
                                base_checkpoint=base_ckpt, progress=False)
@@ -75,7 +76,9 @@ def main() -> None:
           f"encoder {split['encoder'] * 1e3:.2f} ms per frame (batch of 4)")
     state = _run(args.task, args.state_base, "state", args.steps, args.arch)
     rgb = _run(args.task, args.rgb_base, "rgb", args.steps, args.arch)
-    print(f"state: {state:.1f} env-steps/s; rgb: {rgb:.1f} env-steps/s ({state / rgb:.2f}x slower)")
+    drq = _run(args.task, args.rgb_base, "rgb", args.steps, args.arch, ["rl_encoder=drq"])
+    print(f"state: {state:.1f} env-steps/s; rgb, frozen embedding: {rgb:.1f} env-steps/s ({state / rgb:.2f}x slower); "
+          f"rgb, DrQ encoder: {drq:.1f} env-steps/s ({state / drq:.2f}x slower)")
 
 
 if __name__ == "__main__":

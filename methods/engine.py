@@ -186,10 +186,14 @@ class Engine:
         tensorboard: a ``SummaryWriter``-like object (``add_scalar``), or None.
         ppo: the PPO settings to learn on-policy with (``methods.ppo``) instead of SAC; the buffer
             then holds one rollout (``ppo.rollout`` decisions per env) and is emptied by each update.
+        obs_encoder: builds the SAC networks' own observation encoder (an image ``PixelEncoder``:
+            ``rl_encoder=drq``), trained by the critic loss; the buffer keeps the observations'
+            columns from its ``pixel_start`` on as uint8 pixels.
     """
 
     def __init__(self, cfg: EngineConfig, sac: SACConfig, method: Method, train_env, eval_env, store: RunStore,
-                 seed: int, progress: bool = True, label: str = "", tensorboard=None, ppo: PPOConfig | None = None):
+                 seed: int, progress: bool = True, label: str = "", tensorboard=None, ppo: PPOConfig | None = None,
+                 obs_encoder=None):
         if cfg.total_steps is None:
             raise ValueError("EngineConfig.total_steps must be resolved before the engine is built")
         self.cfg, self.sac, self.method, self.env, self.eval_env = cfg, sac, method, train_env, eval_env
@@ -211,13 +215,18 @@ class Engine:
         if not method.learns:
             self.agent = None
         elif ppo is not None:
+            if obs_encoder:
+                raise ValueError("an observation encoder trains in the SAC update; PPO takes none")
             self.agent = PPOAgent(ppo, sac.gamma, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
                                   actor=method.make_actor(sac))
         else:  # a method's own off-policy update (DIPO's), else SAC's
             self.agent = method.make_agent(sac)
+            if self.agent is not None and obs_encoder:
+                raise ValueError(f"{method.name} brings its own agent, which takes no observation encoder")
             if self.agent is None:
                 self.agent = SACAgent(sac, method.actor_in_dim, method.actor_out_dim, train_env.obs_dim,
-                                      method.critic_action_dim, actor=method.make_actor(sac))
+                                      method.critic_action_dim, actor=method.make_actor(sac),
+                                      encoder=obs_encoder() if obs_encoder else None)
         self.acting_agent = self.agent  # what the method acts with: the agent, or its CPU copy
         if self.agent is not None and self.device.type != "cpu":
             self.acting_agent = copy.deepcopy(self.agent)
@@ -237,7 +246,9 @@ class Engine:
             if ppo is not None:
                 fields["episode_end"] = 0  # where GAE's recursion stops
                 capacity = ppo.rollout * train_env.num_envs
-            self.buffer = ReplayBuffer(capacity, fields, self.device)
+            encoder = getattr(self.agent, "encoder", None)
+            pixels = {"obs": encoder.pixel_start, "next_obs": encoder.pixel_start} if encoder is not None else {}
+            self.buffer = ReplayBuffer(capacity, fields, self.device, pixels)
         self.offline = None
         if method.learns and (method.offline_ratio > 0 or method.pretrain_updates > 0):
             episodes = method.offline_transitions()

@@ -235,9 +235,11 @@ class Method:
         """The learned actor's output: uniform in WARMUP, sampled in EXPLORE, tanh(mean) otherwise."""
         if mode == WARMUP:
             return torch.rand(len(obs), self.actor_out_dim, generator=self.generator) * 2 - 1
+        x = obs if actor_in is None else actor_in
+        if getattr(self.agent, "encoder", None) is not None:  # the networks' own image encoder (rl_encoder=drq)
+            x = self.agent.actor_features(x)
         with torch.no_grad():
-            out, _ = self.agent.actor(obs if actor_in is None else actor_in, self.generator,
-                                      deterministic=mode != EXPLORE)
+            out, _ = self.agent.actor(x, self.generator, deterministic=mode != EXPLORE)
         return out
 
     def eval_act(self, obs: torch.Tensor, mode: str) -> torch.Tensor:

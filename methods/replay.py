@@ -2,22 +2,34 @@
 
 Fields and their widths are declared once (``obs``, ``next_obs``, ``actor_out``, ``reward``,
 ``terminated`` plus whatever extras a method stores, such as the base action at s and s');
-``add`` writes N rows at once, ``sample`` gathers a batch with the run's generator.
+``add`` writes N rows at once, ``sample`` gathers a batch with the run's generator. Image
+replay (``pixels``): a field's columns from a given one on are camera pixels (0-255), kept as
+uint8, a quarter of float32's memory, and handed back as floats.
 """
 
 from __future__ import annotations
 
 import torch
 
+PIXELS = ":pixels"  # the suffix of a field's uint8 part
+
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, fields: dict[str, int], device: torch.device | str = "cpu"):
+    def __init__(self, capacity: int, fields: dict[str, int], device: torch.device | str = "cpu",
+                 pixels: dict[str, int] | None = None):
+        """``pixels``: {field: the first of its columns that are pixels}."""
         if capacity < 1:
             raise ValueError(f"buffer capacity must be >= 1, got {capacity}")
         self.capacity, self.device = capacity, torch.device(device)
         self.fields = dict(fields)
-        self.data = {name: torch.zeros((capacity, width) if width else (capacity,), device=self.device)
-                     for name, width in self.fields.items()}
+        self.pixels = dict(pixels or {})
+        self.data = {}
+        for name, width in self.fields.items():
+            start = self.pixels.get(name, width)
+            self.data[name] = torch.zeros((capacity, start) if width else (capacity,), device=self.device)
+            if name in self.pixels:
+                self.data[name + PIXELS] = torch.zeros((capacity, width - start), dtype=torch.uint8,
+                                                       device=self.device)
         self.pos, self.size = 0, 0
 
     def __len__(self) -> int:
@@ -30,15 +42,23 @@ class ReplayBuffer:
             raise KeyError(f"replay rows lack fields {sorted(missing)}")
         n = len(rows[next(iter(self.fields))])
         idx = (torch.arange(n) + self.pos) % self.capacity
+        idx = idx.to(self.device)
         for name in self.fields:
-            self.data[name][idx.to(self.device)] = rows[name].to(self.device, torch.float32).reshape(
-                self.data[name][:n].shape)
+            row = rows[name].to(self.device)
+            if name in self.pixels:
+                start = self.pixels[name]
+                self.data[name + PIXELS][idx] = row[:, start:].to(torch.uint8)
+                row = row[:, :start]
+            self.data[name][idx] = row.to(torch.float32).reshape(self.data[name][:n].shape)
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         idx = torch.randint(0, self.size, (batch_size,), generator=generator).to(self.device)
-        return {name: t[idx] for name, t in self.data.items()}
+        batch = {name: self.data[name][idx] for name in self.fields}
+        for name in self.pixels:
+            batch[name] = torch.cat([batch[name], self.data[name + PIXELS][idx].float()], 1)
+        return batch
 
     def state_dict(self) -> dict:
         return {"pos": self.pos, "size": self.size, "fields": self.fields,

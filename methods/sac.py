@@ -255,13 +255,24 @@ def adam(params, lr: float, cfg: SACConfig, **kwargs) -> torch.optim.Adam:
 
 
 class SACAgent(nn.Module):
-    """Actor, critic ensemble, targets, entropy coefficient and their optimisers."""
+    """Actor, critic ensemble, targets, entropy coefficient and their optimisers.
+
+    With an ``encoder`` (DrQ-v2's recipe: ``rl_encoder=drq``) the observations are raw rows
+    (state, then pixels) that the encoder turns into features: each update encodes the batch's
+    s and s' with fresh random shifts, s with gradients from the critic loss alone (the encoder
+    is in the critic's optimiser), s' without; the actor and its loss read the features detached.
+    Acting goes through ``actor_features``."""
 
     def __init__(self, cfg: SACConfig, actor_in: int, actor_out: int, critic_obs: int, critic_act: int,
-                 device: torch.device | str = "cpu", actor: nn.Module | None = None):
-        """``actor``: a method's own actor (same call as ``SquashedGaussianActor``), else the default."""
+                 device: torch.device | str = "cpu", actor: nn.Module | None = None, encoder: nn.Module | None = None):
+        """``actor``: a method's own actor (same call as ``SquashedGaussianActor``), else the default.
+        ``encoder``: (B, critic_obs) raw observations -> (B, encoder.out_dim) features; the actor's
+        input then begins with the observation's features in place of the observation."""
         super().__init__()
         self.cfg = cfg
+        self.encoder, self.raw_obs_dim = encoder, critic_obs
+        if encoder is not None:
+            actor_in, critic_obs = actor_in - critic_obs + encoder.out_dim, encoder.out_dim
         if actor is not None:
             self.actor = actor
         elif cfg.fixed_std is None:
@@ -278,7 +289,8 @@ class SACAgent(nn.Module):
         self.target_entropy = float(-actor_out if cfg.target_entropy is None else cfg.target_entropy)
         self.to(device)
         self.actor_optim = adam([p for p in self.actor.parameters() if p.requires_grad], cfg.actor_lr, cfg)
-        self.critic_optim = adam(self.critic.parameters(), cfg.critic_lr, cfg)
+        critic_params = list(self.critic.parameters()) + ([] if encoder is None else list(encoder.parameters()))
+        self.critic_optim = adam(critic_params, cfg.critic_lr, cfg)
         entropy_lr = cfg.critic_lr if cfg.entropy_lr is None else cfg.entropy_lr
         self.entropy_optim = adam([self.log_entropy_coef], entropy_lr, cfg)
 
@@ -289,6 +301,22 @@ class SACAgent(nn.Module):
     @property
     def entropy_coef(self) -> torch.Tensor:
         return self.log_entropy_coef.detach().exp()
+
+    def actor_features(self, actor_in: torch.Tensor) -> torch.Tensor:
+        """The actor's input when acting: its leading raw observation encoded (no shift)."""
+        if self.encoder is None:
+            return actor_in
+        with torch.no_grad():
+            features = self.encoder(actor_in[:, :self.raw_obs_dim])
+        return torch.cat([features, actor_in[:, self.raw_obs_dim:]], -1)
+
+    def _encoded(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """``batch`` with obs and next_obs as the encoder's features of shifted frames (s with
+        gradients, s' without)."""
+        obs = self.encoder(batch["obs"], generator, augment=True)
+        with torch.no_grad():
+            next_obs = self.encoder(batch["next_obs"], generator, augment=True)
+        return {**batch, "obs": obs, "next_obs": next_obs}
 
     def q(self, obs: torch.Tensor, action: torch.Tensor, target: bool = False, frozen: bool = False) -> torch.Tensor:
         net = self.critic_target if target else self.critic
@@ -303,6 +331,8 @@ class SACAgent(nn.Module):
         phase). Returns detached loss tensors (no host sync)."""
         cfg = self.cfg
         beta = self.entropy_coef
+        if self.encoder is not None:
+            batch = self._encoded(batch, generator)
         with torch.no_grad():
             target = self.sac_target(batch, method, beta, generator, target_samples, entropy_backup)
         q_data = self.q(batch["obs"], method.critic_action(batch["actor_out"], batch, next_state=False))
@@ -311,9 +341,13 @@ class SACAgent(nn.Module):
         self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_grad = self.critic.clip_member_grads(cfg.max_grad_norm)
+        if self.encoder is not None:
+            nn.utils.clip_grad_norm_(self.encoder.parameters(), cfg.max_grad_norm, foreach=True)
         self.critic_optim.step()
 
         if actor:
+            if self.encoder is not None:
+                batch = {**batch, "obs": batch["obs"].detach()}
             losses = self._actor_update(batch, method, generator, beta)
         else:
             zero = torch.zeros((), device=critic_loss.device)

@@ -70,10 +70,13 @@ class FrozenPolicy:
         seed: seeds the sampling of stochastic models (Diffusion Policy's noise).
         task_id: the task it was trained on (checked by online methods).
         rollout_mode: ``eval`` or ``dropout`` (see the module docstring).
+        obs_encoder: turns the observations it is handed into the model's inputs first (an image
+            base's frozen encoder, where the envs hand over raw frames: ``rl_encoder=drq``).
     """
 
     def __init__(self, model: BaseModel, stats: NormStats, num_envs: int, seed: int = 0,
-                 task_id: str | None = None, rollout_mode: str = "eval"):
+                 task_id: str | None = None, rollout_mode: str = "eval", obs_encoder=None):
+        self.obs_encoder = obs_encoder
         self.rollout_mode = check_rollout_mode(model, rollout_mode)
         self._dropout = rollout_mode == "dropout"
         self.model = model.eval().requires_grad_(False)
@@ -99,6 +102,11 @@ class FrozenPolicy:
         self._queue_pos[mask] = self.chunk_len
 
     def _check(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.obs_encoder is not None:
+            start = time.perf_counter()
+            with torch.no_grad():
+                obs = self.obs_encoder(obs)
+            self.compute_seconds += time.perf_counter() - start
         if obs.shape != (self.num_envs, self.obs_dim):
             raise BenchError(f"base policy expects observations of shape ({self.num_envs}, {self.obs_dim}), "
                              f"got {tuple(obs.shape)}")

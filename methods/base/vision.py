@@ -123,10 +123,11 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     """DrQ's augmentation: each (C, H, W) image padded by ``pad`` (edge pixels repeated) and
     cropped back at a random offset."""
     b, _, h, w = images.shape
+    device = images.device
     padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
-    dy, dx = torch.randint(0, 2 * pad + 1, (2, b, 1), generator=generator)
-    rows, cols = torch.arange(h) + dy, torch.arange(w) + dx  # (B, H), (B, W)
-    out = padded[torch.arange(b)[:, None, None], :, rows[:, :, None], cols[:, None, :]]
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, b, 1), generator=generator, device=device)
+    rows, cols = torch.arange(h, device=device) + dy, torch.arange(w, device=device) + dx  # (B, H), (B, W)
+    out = padded[torch.arange(b, device=device)[:, None, None], :, rows[:, :, None], cols[:, None, :]]
     return out.permute(0, 3, 1, 2)
 
 
@@ -153,14 +154,17 @@ class ImageEncoder(nn.Module):
         self.state_mean.copy_(torch.as_tensor(stats.obs_mean[:self.state_dims]))
         self.state_std.copy_(torch.as_tensor(stats.obs_std[:self.state_dims]).clamp_min(1e-6))
 
-    def forward(self, states: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+    def forward(self, states: torch.Tensor, frames: torch.Tensor, generator: torch.Generator | None = None,
+                augment: bool | None = None) -> torch.Tensor:
+        """``frames`` uint8, or float with the same 0-255 values; ``augment``: random shift (None:
+        in training mode), its offsets drawn from ``generator``."""
         x = frames.permute(0, 3, 1, 2).float() / 255.0 - 0.5
         if self.cameras > 1:  # (B, 3, H, cameras * W) -> (B, 3 * cameras, H, W)
             x = torch.cat(x.chunk(self.cameras, dim=3), dim=1)
         if self.config.pool > 1:
             x = F.avg_pool2d(x, self.config.pool)
-        if self.training and self.config.shift:
-            x = random_shift(x, self.config.shift)
+        if (self.training if augment is None else augment) and self.config.shift:
+            x = random_shift(x, self.config.shift, generator)
         state = (states[:, :self.state_dims].float() - self.state_mean) / self.state_std
         return torch.cat([self.cnn(x), state], dim=1)
 
@@ -225,3 +229,47 @@ def acting_parts(model: nn.Module, stats: NormStats):
         return model, stats, None
     return model.policy, embedding_stats(stats, model.encoder.out_dim), FrameEncoder(model.encoder)
 
+
+class RawFrames:
+    """The env boundary's ``encoder`` for networks that train their own image encoder
+    (``rl_encoder=drq``): each observation becomes one flat row, the state then the frame's
+    pixels (float32 holding the 0-255 values exactly); image replay stores the columns from
+    ``pixel_start`` on as uint8."""
+
+    def __init__(self, state_dim: int, frame_shape: tuple[int, ...]):
+        self.state_dim, self.frame_shape = state_dim, tuple(frame_shape)
+        self.pixel_start = state_dim
+        self.out_dim = state_dim + int(np.prod(frame_shape))
+
+    def __call__(self, states: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        return np.concatenate([states.astype(np.float32), frames.reshape(len(frames), -1).astype(np.float32)], 1)
+
+    def split(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(states (B, D), frames (B, H, W, 3)) of flat rows."""
+        return rows[:, :self.state_dim], rows[:, self.state_dim:].reshape(len(rows), *self.frame_shape)
+
+
+class PixelEncoder(nn.Module):
+    """An ``ImageEncoder`` on ``RawFrames`` rows: (B, state + pixels) -> (B, out_dim)."""
+
+    def __init__(self, encoder: ImageEncoder, raw: RawFrames):
+        super().__init__()
+        self.encoder, self.raw = encoder, raw
+        self.in_dim, self.out_dim, self.pixel_start = raw.out_dim, encoder.out_dim, raw.pixel_start
+
+    def forward(self, rows: torch.Tensor, generator: torch.Generator | None = None,
+                augment: bool = False) -> torch.Tensor:
+        return self.encoder(*self.raw.split(rows), generator=generator, augment=augment)
+
+
+def trainable_encoder(base_encoder: ImageEncoder, raw: RawFrames, init: str) -> PixelEncoder:
+    """The networks' own encoder (DrQ): the base encoder's architecture and state statistics, its
+    weights fresh (``init=scratch``) or the base's as a start (``init=base``); trainable."""
+    encoder = ImageEncoder(base_encoder.config, base_encoder.state_dim, base_encoder.proprio_dim,
+                           base_encoder.cameras)
+    if init == "base":
+        encoder.load_state_dict(base_encoder.state_dict())
+    else:
+        encoder.state_mean.copy_(base_encoder.state_mean)
+        encoder.state_std.copy_(base_encoder.state_std)
+    return PixelEncoder(encoder, raw)

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from bench.bases import train_base
+from bench.probe import probe_base
 from bench.sweep import expand
 from bench.training import load_base, resolve
-from bench.probe import probe_base
 from methods.base.frozen import load_frozen_policy, load_model
 from methods.base.train import default_config
 from methods.base.vision import ImageEncoder, VisionConfig, VisualPolicy, random_shift
@@ -113,10 +113,12 @@ def test_methods_that_cannot_take_images_refuse_before_any_work():
     assert any("sac_finetune" in name and "image observations" in why for name, why in skipped)
 
 
-def test_a_policy_decorator_image_run_killed_by_kill_9_resumes_exactly(visual_base, tmp_path):
+@pytest.mark.parametrize("rl_encoder", ["frozen", "drq"])
+def test_a_policy_decorator_image_run_killed_by_kill_9_resumes_exactly(visual_base, tmp_path, rl_encoder):
     tiny = ["sac.hidden=[32,32]", "sac.batch_size=32", "sac.learning_starts=60", "sac.training_freq=16",
             "engine.num_envs=2", "engine.eval_envs=2", "engine.eval_episodes=2", "engine.eval_every=240",
-            "engine.checkpoint_every=160", "engine.log_every=80", "engine.threads=1", "method.H=200"]
+            "engine.checkpoint_every=160", "engine.log_every=80", "engine.threads=1", "method.H=200",
+            f"rl_encoder={rl_encoder}"]
     common = ["train", PEN, "--method", "policy_decorator", "--base", "diffusion", "--obs-mode", "rgb",
               "--base-ckpt", str(visual_base.checkpoint), "--steps", "480", *[x for o in tiny for x in ("--set", o)],
               "--json"]
@@ -126,6 +128,13 @@ def test_a_policy_decorator_image_run_killed_by_kill_9_resumes_exactly(visual_ba
     config = json.loads((whole / "config.json").read_text())["config"]
     assert config["obs_mode"] == "rgb"
     assert json.loads((whole / "run.json").read_text())["base_policy"]["encoder_dim"] == 40
+    state = torch.load(next((whole / "checkpoints").glob("*.pt")), weights_only=False)
+    buffer = state["buffer"]["data"]
+    if rl_encoder == "drq":  # image replay: the state, then the frame's pixels as uint8
+        assert buffer["obs"].shape[1] == 45 and buffer["obs:pixels"].dtype == torch.uint8
+        assert buffer["obs:pixels"].shape[1] == 128 * 128 * 3 and buffer["obs:pixels"].float().std() > 0
+    else:  # embedding replay
+        assert buffer["obs"].shape[1] == 40 and "obs:pixels" not in buffer
     cut = tmp_path / "cut"
     proc = subprocess.Popen(_bench(*common, "--out", str(cut)), env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
@@ -138,3 +147,82 @@ def test_a_policy_decorator_image_run_killed_by_kill_9_resumes_exactly(visual_ba
     subprocess.run(_bench(*common, "--out", str(cut)), check=True, env=env, capture_output=True)
     assert json.loads((cut / "run.json").read_text())["resumes"] == 1
     assert _comparable(cut) == _comparable(whole)
+
+
+def test_image_replay_keeps_pixels_as_uint8_and_hands_them_back_exactly():
+    from methods.replay import ReplayBuffer
+
+    buffer = ReplayBuffer(8, {"obs": 5, "reward": 0}, pixels={"obs": 2})
+    rows = torch.cat([torch.randn(4, 2), torch.randint(0, 256, (4, 3)).float()], 1)
+    buffer.add({"obs": rows, "reward": torch.arange(4.0)})
+    assert buffer.data["obs"].shape == (8, 2) and buffer.data["obs:pixels"].dtype == torch.uint8
+    batch = buffer.sample(16, torch.Generator().manual_seed(0))
+    by_reward = {int(r): o for r, o in zip(batch["reward"], batch["obs"], strict=True)}
+    assert all(torch.equal(o, rows[i]) for i, o in by_reward.items())
+    restored = ReplayBuffer(8, {"obs": 5, "reward": 0}, pixels={"obs": 2})
+    restored.load_state_dict(buffer.state_dict())
+    assert torch.equal(restored.data["obs:pixels"], buffer.data["obs:pixels"])
+
+
+class _PlainHooks:
+    """The method hooks of a plain SAC actor on the observation."""
+
+    def actor_input(self, obs, batch, next_state):
+        return obs
+
+    def critic_action(self, actor_out, batch, next_state):
+        return actor_out
+
+    def critic_loss_extra(self, agent, batch, generator):
+        return 0.0
+
+    def actor_loss(self, agent, batch, default, log_prob):
+        return default
+
+
+def _drq_agent(critic_lr: float):
+    from methods.base.vision import PixelEncoder, RawFrames
+    from methods.sac import SACAgent, SACConfig
+
+    torch.manual_seed(0)
+    raw = RawFrames(3, (16, 16, 3))
+    encoder = PixelEncoder(ImageEncoder(VisionConfig(features=8, shift=2, state="full"), 3, None), raw)
+    cfg = SACConfig(hidden=(16,), batch_size=4, critic_lr=critic_lr, actor_lr=1e-2)
+    return SACAgent(cfg, raw.out_dim, 2, raw.out_dim, 2, encoder=encoder), raw
+
+
+def _frames_batch(raw, n=6):
+    rows = torch.cat([torch.randn(n, 3), torch.randint(0, 256, (n, 16 * 16 * 3)).float()], 1)
+    return {"obs": rows, "next_obs": rows.flip(0), "actor_out": torch.rand(n, 2) * 2 - 1,
+            "reward": -torch.ones(n), "terminated": torch.zeros(n)}
+
+
+def test_a_drq_agent_trains_its_encoder_through_the_critic_loss_alone():
+    agent, raw = _drq_agent(critic_lr=1e-2)
+    assert agent.critic.members[0][0].in_features == 8 + 3 + 2  # features and state, then the action
+    assert agent.actor.trunk[0][0].in_features == 8 + 3
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    agent.update(_frames_batch(raw), _PlainHooks(), torch.Generator().manual_seed(1))
+    changed = {k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])}
+    assert any(k.startswith("encoder.encoder.cnn") for k in changed) and any(k.startswith("actor.") for k in changed)
+    assert not any("state_mean" in k or "state_std" in k for k in changed)
+    # with the critic's learning rate at 0 the actor still learns, the encoder does not: the
+    # actor loss reads its features detached
+    agent, raw = _drq_agent(critic_lr=0.0)
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    agent.update(_frames_batch(raw), _PlainHooks(), torch.Generator().manual_seed(1))
+    changed = {k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])}
+    assert any(k.startswith("actor.") for k in changed) and not any(k.startswith("encoder.") for k in changed)
+    # acting encodes the frames without a shift: the same rows give the same actions
+    rows = _frames_batch(raw)["obs"]
+    x = agent.actor_features(rows)
+    assert x.shape == (6, 11) and torch.equal(x, agent.actor_features(rows))
+
+
+def test_rl_encoder_drq_needs_image_observations_and_the_sac_core():
+    with pytest.raises(BenchError, match="rl_encoder=drq .*needs obs_mode=rgb and backbone=sac .*state, sac"):
+        resolve(PEN, "policy_decorator", "diffusion", overrides=["rl_encoder=drq"])
+    with pytest.raises(BenchError, match="unknown rl_encoder 'pixels'. Valid: drq, drq_base, frozen"):
+        resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=rgb", "rl_encoder=pixels"])
+    assert resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=rgb", "rl_encoder=drq_base"]).rl_encoder \
+        == "drq_base"
