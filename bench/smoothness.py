@@ -91,7 +91,7 @@ def recorded_rollouts(engine, mode: str, episodes: int, policy=None) -> list[dic
 
 def engine_from_run(run_dir: Path, eval_episodes: int):
     """The engine of a stored run, resumed from its last checkpoint, writing nothing."""
-    from bench.training import build_engine, load_base, resolve, stored_overrides
+    from bench.training import build_engine, file_sha256, load_base, resolve, stored_overrides
     from tasks.registry import get_task
 
     stored = rundir.read_json(run_dir / rundir.CONFIG)
@@ -104,6 +104,10 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
         checkpoint = stored.get("base_checkpoint")
         if not checkpoint or not Path(checkpoint).exists():
             raise BenchError(f"{run_dir}: its base checkpoint is not on this machine ({checkpoint})")
+        digest = (info.get("base_policy") or {}).get("sha256")
+        if digest and file_sha256(checkpoint) != digest:  # the same path, retrained elsewhere
+            raise BenchError(f"{run_dir}: the base checkpoint at {checkpoint} is not the one it ran with "
+                             f"(sha256 {digest[:12]})")
         make_base, chunk, _ = load_base(get_task(resolved.task), resolved.base, checkpoint, resolved.base_rollout,
                                         resolved.obs_mode)
     demos = None

@@ -19,7 +19,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``offline_ratio`` (property) | the share of each update batch drawn from ``offline_transitions()`` (0: none; RLPD 0.5) |
 | ``pretrain_updates`` (property) | updates on offline batches alone before the first env step (Cal-QL's offline phase; 0: none). Those batches also carry ``mc_return`` |
 | ``backbones`` | the RL cores the method runs on (``("sac",)``; Policy Decorator and Residual RL also ``"ppo"``, ``--set backbone=ppo``) |
-| ``image_obs`` | can run on image observations (``obs_mode=rgb``): it reads the observation only as a vector (the frozen encoder's embedding) and never reaches into the base's own inputs (default False; the base alone, Policy Decorator, Residual RL and JSRL: True) |
+| ``image_obs`` | can run on image observations (``obs_mode=rgb``): it reads the observation only as a vector (the frozen encoder's embedding, or with ``rl_encoder=drq`` the raw rows its agent encodes) and never reaches into the base's own inputs (default False; the base alone, Policy Decorator, Residual RL and JSRL: True) |
 | ``refuses_base(arch)`` (classmethod) | why the method cannot run on a base of that architecture (None: it can), checked before any work |
 | ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
 
