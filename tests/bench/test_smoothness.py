@@ -26,8 +26,9 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
 
     out = tmp_path / "sweep" / "adroit/Door/policy_decorator/mlp/seed=0"
     sets = [arg for item in TINY for arg in ("--set", item)]
+    ckpt = tiny_base(tmp_path)
     done = subprocess.run([sys.executable, "-m", "bench.cli", "train", "adroit/Door", "--method", "policy_decorator",
-                           "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--steps", "600",
+                           "--base", "mlp", "--base-ckpt", str(ckpt), "--steps", "600",
                            "--out", str(out), *sets], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-1500:]
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
@@ -40,6 +41,12 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
     assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # the run is untouched
+    with open(ckpt, "ab") as f:  # other weights at the same path (the base retrained elsewhere)
+        f.write(b"\0")
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4"],
+                            capture_output=True, text=True)
+    assert result.returncode != 0 and "is not the one it ran with (sha256" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_the_base_row_is_the_checkpoints_base_even_from_a_fish_run_whose_step_0_is_vinn(tmp_path):
