@@ -226,3 +226,27 @@ def test_rl_encoder_drq_needs_image_observations_and_the_sac_core():
         resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=rgb", "rl_encoder=pixels"])
     assert resolve(PEN, "policy_decorator", "diffusion", overrides=["obs_mode=rgb", "rl_encoder=drq_base"]).rl_encoder \
         == "drq_base"
+
+
+def test_a_drq_update_keeps_every_tensor_on_the_learners_device(monkeypatch):
+    """As tests/methods/test_device.py checks the other learners: on torch's meta device any
+    tensor an update takes from the CPU raises."""
+    from methods.replay import ReplayBuffer
+
+    monkeypatch.setattr(torch.__future__, "_swap_module_params_on_conversion", True)
+    meta = torch.device("meta")
+    agent, raw = _drq_agent(critic_lr=1e-2)
+    agent.to(meta)
+    real_clip = torch.nn.utils.clip_grad_norm_  # torch's multi-tensor helpers refuse meta tensors by name
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_",
+                        lambda params, max_norm, foreach=None, **kw: real_clip(params, max_norm, foreach=False, **kw))
+    for optimizer in agent.optimizers().values():
+        for group in optimizer.param_groups:
+            group["foreach"] = False
+    fields = {"obs": raw.out_dim, "next_obs": raw.out_dim, "actor_out": 2, "reward": 0, "terminated": 0}
+    buffer = ReplayBuffer(8, fields, meta, pixels={"obs": 3, "next_obs": 3})
+    buffer.add(_frames_batch(raw))
+    losses = agent.update(buffer.sample(4, torch.Generator()), _PlainHooks(), torch.Generator())
+    tensors = [*agent.parameters(), *agent.buffers(), *losses.values(), *buffer.data.values()]
+    assert all(t.device == meta for t in tensors)
+    assert buffer.data["obs:pixels"].dtype == torch.uint8
