@@ -13,6 +13,7 @@ This module is the only one that knows the on-disk format of a run; everything e
         DONE                 written last
     OUT/sweep.json           every run a sweep asked for in OUT
     OUT/slurm_jobs.json      SLURM job id of each submitted run
+    OUT/.sweep.lock          held (flock) while a sweep merges its runs into sweep.json
 
 Every file is written whole (temp file, fsync, rename), so a reader never sees half a file; a
 reader still checks what it reads (a disk, a copy or a person can damage a file) and names
@@ -45,6 +46,7 @@ CONFIG, INFO, EVALS, TRAIN, DONE, LOG, LOCK = ("config.json", "run.json", "eval.
                                                "log.txt", ".lock")
 CHECKPOINT = Path("checkpoints") / "last.pt"
 SWEEP, SLURM_JOBS = "sweep.json", "slurm_jobs.json"
+SWEEP_LOCK = ".sweep.lock"  # held while a sweep merges its runs into sweep.json
 EVAL_COLUMNS = ("env_step", "success_once", "success_at_end", "return", "length")
 TRAIN_COLUMNS = ("env_step", "wall_time", "key", "value")
 STALE_SECONDS = 1800  # a "running" run on another host whose files have not changed for this long
@@ -441,14 +443,18 @@ def _manifest_entry(entry) -> dict | None:
 
 
 def write_sweep(out: Path, argv: list[str], skipped: list, runs: list[dict]) -> None:
-    """Add ``runs`` to OUT/sweep.json (every run ever asked for in OUT)."""
-    try:
-        earlier = read_sweep(out)["runs"]
-    except Damaged:
-        earlier = []  # rebuilt from this sweep; the runs themselves are untouched
-    new_keys = {_key(r) for r in runs}
-    merged = [r for r in earlier if _key(r) not in new_keys] + runs
-    write_json(Path(out) / SWEEP, {"argv": argv, "skipped": skipped, "runs": merged})
+    """Add ``runs`` to OUT/sweep.json (every run ever asked for in OUT). Sweeps started side by
+    side into one OUT take turns (a flock on OUT/.sweep.lock), so none loses another's runs."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with open(Path(out) / SWEEP_LOCK, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            earlier = read_sweep(out)["runs"]
+        except Damaged:
+            earlier = []  # rebuilt from this sweep; the runs themselves are untouched
+        new_keys = {_key(r) for r in runs}
+        merged = [r for r in earlier if _key(r) not in new_keys] + runs
+        write_json(Path(out) / SWEEP, {"argv": argv, "skipped": skipped, "runs": merged})
 
 
 def _key(run: dict) -> tuple:

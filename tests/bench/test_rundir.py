@@ -189,3 +189,23 @@ def test_a_read_only_out_is_one_line(tmp_path):
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert "cannot create" in out.stderr or "cannot write" in out.stderr
     assert time.time() - start < 60
+
+
+def test_sweeps_started_side_by_side_into_one_out_keep_each_others_runs(tmp_path, monkeypatch):
+    import threading
+
+    real_read = rundir.read_sweep
+
+    def slow_read(out):  # widens the read-merge-write window, where an unlocked merge loses runs
+        manifest = real_read(out)
+        time.sleep(0.2)
+        return manifest
+
+    monkeypatch.setattr(rundir, "read_sweep", slow_read)
+    runs = [{"task": "adroit/Pen", "method": m, "variant": "mlp", "seed": 0, "args": []} for m in ("a", "b", "c")]
+    threads = [threading.Thread(target=rundir.write_sweep, args=(tmp_path, [m["method"]], [], [m])) for m in runs]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(r["method"] for r in real_read(tmp_path)["runs"]) == ["a", "b", "c"]
