@@ -207,7 +207,8 @@ def provenance(seed: int) -> dict:
     slurm = {k.lower(): os.environ[k] for k in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID")
              if k in os.environ}
     return {**code, "packages": versions, "python": platform.python_version(), "host": socket.gethostname(),
-            "platform": platform.platform(), "cpu": cpu_model(), "torch_threads": torch.get_num_threads(),
+            "platform": platform.platform(), "cpu": cpu_model(), "cpu_signature": cpu_signature(),
+            "torch_threads": torch.get_num_threads(),
             "seed": seed, **slurm}
 
 
@@ -219,6 +220,27 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+FLOAT_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
+def cpu_signature() -> str:
+    """What decides a CPU's float kernels beyond its (often truncated) model name: vendor,
+    family and model numbers and the vector instruction sets; two machines that both read "AMD
+    EPYC" can differ here, and then in the last digits of a run."""
+    fields, flags = {}, set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = (part.strip() for part in line.partition(":"))
+            if key == "flags":
+                flags = set(value.split())
+                break
+            fields.setdefault(key, value)
+    except OSError:
+        return platform.machine() or "unknown"
+    isa = " ".join(f for f in FLOAT_FLAGS if f in flags)
+    return f"{fields.get('vendor_id', '?')} family {fields.get('cpu family', '?')} model {fields.get('model', '?')}; {isa}"
 
 
 # ---- the run ------------------------------------------------------------------------------------

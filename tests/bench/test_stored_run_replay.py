@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.training import cpu_model, stored_overrides
+from bench.training import cpu_model, cpu_signature, stored_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "results" / "pen_comparison"
@@ -32,11 +32,14 @@ def _rows(path: Path, upto: int) -> list[tuple]:
 
 
 def _stored_run() -> Path | None:
-    """The first finished Policy Decorator run of the study that records its base's digest."""
+    """The first finished Policy Decorator run of the study that records its base's digest, one
+    that also records its CPU's signature first."""
+    found = []
     for run_dir in sorted((STUDY / "adroit" / "Pen" / "policy_decorator" / "mlp").glob("seed=*")):
-        if (run_dir / "DONE").exists() and json.loads((run_dir / "run.json").read_text())["base_policy"].get("sha256"):
-            return run_dir
-    return None
+        run = json.loads((run_dir / "run.json").read_text()) if (run_dir / "DONE").exists() else None
+        if run and run["base_policy"].get("sha256"):
+            found.append(("cpu_signature" not in run["provenance"], run_dir))
+    return min(found)[1] if found else None
 
 
 def _base_checkpoint(recorded: str, digest: str) -> Path | None:
@@ -57,9 +60,11 @@ def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
     provenance = run["provenance"]
     import torch
 
-    if provenance["cpu"] != cpu_model() or provenance["packages"]["torch"] != torch.__version__:
-        pytest.skip(f"the stored run's floats are {provenance['cpu']} / torch {provenance['packages']['torch']}'s; "
-                    f"this is {cpu_model()} / torch {torch.__version__}")
+    stored_cpu = provenance.get("cpu_signature", provenance["cpu"])  # runs before 2026-12-21 record the name only
+    this_cpu = cpu_signature() if "cpu_signature" in provenance else cpu_model()
+    if stored_cpu != this_cpu or provenance["packages"]["torch"] != torch.__version__:
+        pytest.skip(f"the stored run's floats are {stored_cpu} / torch {provenance['packages']['torch']}'s; "
+                    f"this is {this_cpu} / torch {torch.__version__}")
     checkpoint = _base_checkpoint(run["base_policy"]["checkpoint"], run["base_policy"]["sha256"])
     if checkpoint is None:
         pytest.skip(f"the stored run's base (sha256 {run['base_policy']['sha256'][:12]}) is not on this machine")
