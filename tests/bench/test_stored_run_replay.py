@@ -9,7 +9,6 @@ skipped."""
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import subprocess
 import sys
@@ -17,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.training import cpu_model, cpu_signature, stored_overrides
+from bench.training import cpu_model, cpu_signature, file_sha256, stored_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "results" / "pen_comparison"
@@ -45,7 +44,7 @@ def _stored_run() -> Path | None:
 def _base_checkpoint(recorded: str, digest: str) -> Path | None:
     """Where the stored run's base is on this machine: its recorded path or the study's copy."""
     for path in (Path(recorded), *sorted((STUDY / "bases").glob("*.pt"))):
-        if path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == digest:
+        if path.exists() and file_sha256(path) == digest:
             return path
     return None
 
