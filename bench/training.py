@@ -418,7 +418,8 @@ def build_engine(config: RunConfig, store, make_base=None, chunk: int = 1, progr
                         make_base=make_base, base_arch=config.base, chunk=chunk, seed=config.seed,
                         generator=torch.Generator().manual_seed(config.seed + 2), demos=demos,
                         backbone=config.backbone, obs_dim=encoder.out_dim if encoder else spec.obs_dim)
-    envs = dict(workers=config.engine.env_workers, obs_mode=config.obs_mode, encoder=encoder)
+    envs = dict(workers=config.engine.env_workers, obs_mode=config.obs_mode, encoder=encoder,
+                sim_backend=config.engine.sim_backend)
     eval_env = make_vec_env(spec, config.engine.eval_envs, config.seed + 1, **envs)
     train_env = make_vec_env(spec, config.engine.num_envs, config.seed, **envs) if cls.learns else eval_env
     try:

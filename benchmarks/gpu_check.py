@@ -7,10 +7,12 @@
    (the base alone, acting on the CPU) must be identical and the first logged losses within
    ``TOLERANCE`` of each other (the updates' noise comes from the device's generator, so the
    runs are the same algorithm on different random draws, not the same numbers).
-2. Speed: a short Policy Decorator run on ManiSkill StackCube (BeT base) with the learner on the
-   GPU and 16 envs (simulated on the CPU: ``engine.env_workers`` of them in worker processes;
-   ManiSkill's own GPU simulation is not wired into bench yet), its env-steps/s and the GPU's peak
-   memory beside the same run on the CPU.
+2. Speed: a short Policy Decorator run on ManiSkill StackCube (BeT base) three ways: all on the
+   CPU (16 envs, ``engine.env_workers`` worker processes); the learner on the GPU, same envs; and
+   the learner on the GPU with ManiSkill's GPU simulation (``engine.sim_backend=gpu``,
+   ``--gpu-envs`` envs in one scene): env-steps/s and the GPU's peak memory of each.
+3. The env contract on the GPU scene: ``tests/tasks/test_maniskill_batch.py`` (its CUDA test
+   checks that the GPU scene's envs start where the CPU's per-env simulators do).
 
 It prints the device, the GPU and the CPU, and exits non-zero if a check fails. Without CUDA it
 says so and exits 2.
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -53,6 +56,7 @@ def main() -> int:
     parser.add_argument("--stackcube-ckpt", default=None, help="a BeT StackCube base (default: trained now)")
     parser.add_argument("--stackcube-steps", type=int, default=8000)
     parser.add_argument("--workers", type=int, default=4)
+    parser.add_argument("--gpu-envs", type=int, default=256, help="envs in the GPU simulation's scene")
     args = parser.parse_args()
     machine = cpu_isa()
     print(f"CPU: {machine['cpu']} ({', '.join(machine['isa'])}); torch {torch.__version__}", flush=True)
@@ -80,14 +84,26 @@ def main() -> int:
         if not close:
             failures.append(f"{key} {value:.4g} vs {gpu_losses[key]:.4g}")
 
-    speed = ["engine.num_envs=16", f"engine.env_workers={args.workers}", "engine.eval_every=100000",
-             "engine.eval_episodes=4", "sac.learning_starts=2000"]
-    for device in ("cpu", "cuda"):
+    cpu_sim = ["engine.num_envs=16", f"engine.env_workers={args.workers}"]
+    gpu_sim = ["engine.sim_backend=gpu", f"engine.num_envs={args.gpu_envs}", "engine.eval_envs=4"]
+    common = ["engine.eval_every=100000", "engine.eval_episodes=4", "sac.learning_starts=2000"]
+    for device, sim in (("cpu", cpu_sim), ("cuda", cpu_sim), ("cuda", gpu_sim)):
         torch.cuda.reset_peak_memory_stats()
-        summary, _ = _run("maniskill/StackCube", "bet", device, args.stackcube_steps, speed, args.stackcube_ckpt)
+        label = f"StackCube learner {device}, {'GPU' if sim is gpu_sim else 'CPU'} simulation"
+        try:
+            summary, _ = _run("maniskill/StackCube", "bet", device, args.stackcube_steps, [*common, *sim],
+                              args.stackcube_ckpt)
+        except Exception as error:  # noqa: BLE001 - report it and go on to the other checks
+            failures.append(f"{label}: {error}")
+            print(f"{label}: FAILED {error}", flush=True)
+            continue
         memory = torch.cuda.max_memory_allocated() / 2**20
-        print(f"StackCube {device}: {summary['env_steps_per_s']} env-steps/s (evaluation excluded), "
+        print(f"{label}: {summary['env_steps_per_s']} env-steps/s (evaluation excluded), "
               f"{summary['wall_time']} s wall, GPU peak {memory:.0f} MiB", flush=True)
+    tests = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                            str(Path(__file__).resolve().parents[1] / "tests/tasks/test_maniskill_batch.py")])
+    if tests.returncode:
+        failures.append("tests/tasks/test_maniskill_batch.py failed on this machine")
     print(json.dumps({"failures": failures}), flush=True)
     return 1 if failures else 0
 

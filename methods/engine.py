@@ -50,6 +50,7 @@ from methods.offline import mc_returns
 from methods.ppo import PPOAgent, PPOConfig
 from methods.replay import NStepReturns, ReplayBuffer
 from methods.sac import SACAgent, SACConfig
+from tasks.envs import SIM_BACKENDS
 
 CHECKPOINT_FORMAT = 2
 PRECISIONS = ("fp32", "bf16")
@@ -97,6 +98,10 @@ class EngineConfig:
         env_workers: 0 steps the simulators in the training process; W > 0 steps the training
             envs (and, separately, the evaluation envs) in W worker processes each, all at once,
             with the same results (``tasks.workers``), for nodes with more cores than runs.
+        sim_backend: ``cpu`` (one simulator per env, any task); ``gpu``: a ManiSkill task's envs
+            all in one scene of ManiSkill's GPU simulation (``tasks.maniskill_batch``; the
+            training envs in one scene, the evaluation envs in another); ``cpu_batched``: that
+            code on ManiSkill's CPU simulation (one env per scene: for tests).
         compile: ``torch.compile`` the off-policy update (compiles for tens of seconds first; fused
             elementwise ops round differently, so it is an option, off by default).
     """
@@ -115,12 +120,19 @@ class EngineConfig:
     precision: str = "fp32"
     device: str = "auto"
     env_workers: int = 0
+    sim_backend: str = "cpu"
     compile: bool = False
 
     def __post_init__(self):
         resolve_device(self.device)  # a clear error before any work
         if self.env_workers < 0:
             raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
+        if self.sim_backend not in SIM_BACKENDS:
+            raise ValueError(f"sim_backend must be one of {', '.join(SIM_BACKENDS)}, got {self.sim_backend!r}")
+        if self.sim_backend == "gpu" and not torch.cuda.is_available():
+            raise ValueError(f"sim_backend=gpu (ManiSkill's GPU simulation): torch {torch.__version__} sees no CUDA device")
+        if self.sim_backend != "cpu" and self.env_workers:
+            raise ValueError(f"sim_backend={self.sim_backend} steps one batched scene: env_workers must be 0")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",

@@ -26,6 +26,10 @@ from tasks.errors import BenchError
 from tasks.registry import TaskSpec, get_task, gym_id, suite_module
 from tasks.workers import LocalEnvs, WorkerEnvs
 
+# engine.sim_backend: one simulator per env (any task), or ManiSkill's batched scene
+# (``tasks.maniskill_batch``) on the GPU, or on the CPU with one env (the GPU path's code, testable anywhere)
+SIM_BACKENDS = {"cpu": None, "gpu": "physx_cuda", "cpu_batched": "physx_cpu"}
+
 
 @dataclass(frozen=True)
 class EpisodeResult:
@@ -161,13 +165,14 @@ SparseSuccessEnv = TaskEnv  # its former name
 
 
 class VecTaskEnv:
-    """N envs of one task, with torch tensors in and out; their simulators step in this process
-    or in worker processes (``tasks.workers``), with the same results either way.
+    """N envs of one task, with torch tensors in and out; their simulators step in this process,
+    in worker processes (``tasks.workers``) or in one batched ManiSkill scene
+    (``tasks.maniskill_batch``), with the same results (the GPU's physics aside).
 
     Args:
         spec: the task.
         envs: single envs from ``make_env`` (``TaskEnv``s), or a pool that holds them
-            (``tasks.workers.WorkerEnvs``).
+            (``tasks.workers.WorkerEnvs``, ``tasks.maniskill_batch.ManiSkillBatch``).
         seed: the run's seed; episode seeds derive from it (``episode_seed``).
         make: builds one more such env (``renew`` rebuilds the simulators with it).
         encoder: for image observations: (states (k, D), frames (k, H, W, 3) uint8) -> (k, out_dim)
@@ -311,8 +316,8 @@ def make_env(task: str | TaskSpec, terminate_on_success: bool = True,
 
 def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_success: bool = True,
                  model_split: str = "target", workers: int = 0, obs_mode: str = "state",
-                 encoder: Callable | None = None) -> VecTaskEnv:
-    """N parallel envs of ``task`` (CPU simulation), seeded deterministically from ``seed``.
+                 encoder: Callable | None = None, sim_backend: str = "cpu") -> VecTaskEnv:
+    """N parallel envs of ``task``, seeded deterministically from ``seed``.
 
     Args:
         task: a registry id or spec.
@@ -325,15 +330,27 @@ def make_vec_env(task: str | TaskSpec, num_envs: int, seed: int, terminate_on_su
             results, stepped at the same time).
         obs_mode / encoder: image observations (``TaskEnv``'s ``obs_mode``) turned into flat ones by
             ``encoder`` (``VecTaskEnv``), which ``rgb`` needs.
+        sim_backend: ``cpu`` (one simulator per env), ``gpu`` (ManiSkill tasks: all envs in one
+            scene of ManiSkill's GPU simulation), ``cpu_batched`` (the same code on ManiSkill's CPU
+            simulation, one env).
     """
     if num_envs < 1:
         raise BenchError(f"num_envs must be >= 1, got {num_envs}")
+    if sim_backend not in SIM_BACKENDS:
+        raise BenchError(f"sim backend must be one of {', '.join(SIM_BACKENDS)}, got {sim_backend!r}")
     if (obs_mode == "state") != (encoder is None):
         raise BenchError(f"obs_mode {obs_mode!r} with{'out' if encoder is None else ''} an encoder: image "
                          "observations reach the engine only as an encoder's vectors, state ones as they are")
     if workers < 0:
         raise BenchError(f"env workers must be >= 0, got {workers}")
     spec = get_task(task) if isinstance(task, str) else task
+    if SIM_BACKENDS[sim_backend]:
+        if workers or obs_mode != "state":
+            raise BenchError(f"sim backend {sim_backend} steps one batched scene: state observations, no env workers")
+        from tasks.maniskill_batch import ManiSkillBatch
+
+        return VecTaskEnv(spec, ManiSkillBatch(spec, num_envs, SIM_BACKENDS[sim_backend], terminate_on_success,
+                                               model_split), seed)
     if workers:
         if get_task(spec.id) is not spec:
             raise BenchError(f"{spec.id}: env workers build envs from the task registry; this spec is not in it")

@@ -1,4 +1,5 @@
-"""ManiSkill3 suite: availability checks and single CPU-sim envs with flat state observations."""
+"""ManiSkill3 suite: availability checks, single CPU-sim envs with flat state observations, and
+ManiSkill's batched envs (``tasks.maniskill_batch``)."""
 
 from __future__ import annotations
 
@@ -85,10 +86,17 @@ def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state
 
     Terminations of the simulator are ignored: the caller decides when an episode ends.
     """
-    spec.require_available()  # before gym.make, which would prompt on stdin for assets
-    require_render_device()
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
+    return CPUGymWrapper(make_batched_env(spec, model_split, obs_mode), ignore_terminations=True)
+
+
+def make_batched_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state", num_envs: int = 1,
+                     sim_backend: str = "physx_cpu") -> gym.Env:
+    """ManiSkill's own env: ``num_envs`` envs in one scene (more than one needs ``physx_cuda``),
+    batched torch tensors in and out, the simulator's terminations and time limit not acted on."""
+    spec.require_available()  # before gym.make, which would prompt on stdin for assets
+    require_render_device()
     kwargs = dict(spec.env_kwargs)
     if obs_mode == "rgb":  # the state as well, for the robot's joints beside the frames
         kwargs.update(robot_uids="panda_wristcam", sensor_configs=dict(width=CAMERA_SIZE, height=CAMERA_SIZE))
@@ -97,15 +105,14 @@ def make_env(spec: TaskSpec, model_split: str = "target", obs_mode: str = "state
     if model_ids:
         env_id, kwargs["model_ids"] = SPLIT_ENV_IDS[spec.env_id], model_ids
     try:
-        env = gym.make(
+        return gym.make(
             env_id, obs_mode="state" if obs_mode == "state" else "state+rgb", control_mode=spec.control_mode,
-            sim_backend="physx_cpu",
+            sim_backend=sim_backend, num_envs=num_envs,
             render_mode=None, render_backend=render_backend(), reward_mode="sparse",
             max_episode_steps=spec.horizon, **kwargs,
         )
     except RuntimeError as error:
         raise (explain_vulkan_failure(error) or error) from error
-    return CPUGymWrapper(env, ignore_terminations=True)
 
 
 def split_obs(env, obs: dict) -> tuple[np.ndarray, np.ndarray]:
