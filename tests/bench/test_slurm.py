@@ -29,7 +29,7 @@ def _cluster_up() -> bool:
     return out.returncode == 0 and any(s in out.stdout for s in ("idle", "mix", "alloc"))
 
 
-pytestmark = [pytest.mark.slow,
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("slurm"),  # one after another: one small cluster
               pytest.mark.skipif(not _cluster_up(), reason="no SLURM cluster (start one: scripts/slurm_local.sh)")]
 
 
