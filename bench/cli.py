@@ -653,7 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("smoothness", help="action smoothness (first difference, jerk) of stored policies")
-    p.add_argument("results", help="a results directory; every done run with a checkpoint is rolled out")
+    p.add_argument("results", help="a results directory; every done run with its checkpoint and base here is rolled out "
+                   "(the others are named on stderr)")
     p.add_argument("--episodes", type=int, default=50, help="fixed-seed episodes per policy (default 50)")
     p.add_argument("--no-base", action="store_true", help="leave out the base alone")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")

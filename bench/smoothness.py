@@ -126,16 +126,23 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
 
 def smoothness(root: Path, episodes: int = 50, base: bool = True, progress=print) -> pd.DataFrame:
     """One row per rolled-out episode: task, policy (a method/variant, or ``base``), seed, success,
-    length, first_diff, jerk."""
+    length, first_diff, jerk. Done runs whose final checkpoint or base is not on this machine are
+    left out, each said through ``progress``; none left is an error."""
     rows, bases_done = [], set()
     runs = [d for d in rundir.find_runs(root) if (d / rundir.DONE).exists()]
     if not runs:
         raise BenchError(f"no done runs under {root}")
+    skipped = []  # runs whose checkpoint or base is not on this machine (a study pooled across machines)
     for run_dir in runs:
         info = rundir.read_json(run_dir / rundir.INFO)
         if info.get("method") == "base":
             continue
-        engine, checkpoint, info = engine_from_run(run_dir, episodes)
+        try:
+            engine, checkpoint, info = engine_from_run(run_dir, episodes)
+        except BenchError as error:
+            skipped.append(str(error))
+            progress(f"smoothness: skipped {error}")
+            continue
         try:
             label = f"{info['method']}/{run_dir.parent.name}"
             progress(f"smoothness: {info['task']} {label} seed={info['seed']}")
@@ -149,6 +156,9 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, progress=print
                                  "seed": info["seed"], **row})
         finally:
             engine.close()
+    if not rows:
+        raise BenchError(f"nothing under {root} to roll out: {skipped[0]}"
+                         + (f" (and {len(skipped) - 1} more runs)" if len(skipped) > 1 else ""))
     return pd.DataFrame(rows)
 
 

@@ -4,6 +4,7 @@ its checkpoint without writing to it (real Door env, tiny base)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -41,11 +42,19 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
     assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # the run is untouched
+    copy = out.parent / "seed=1"  # a done run whose checkpoints stayed on another machine: left out, said so
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("checkpoints"))
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4",
+                             "--json"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-1500:]
+    assert json.loads(result.stdout) == list(rows.values())
+    assert f"skipped {copy}: no checkpoint to roll out" in result.stderr
     with open(ckpt, "ab") as f:  # other weights at the same path (the base retrained elsewhere)
         f.write(b"\0")
     result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4"],
                             capture_output=True, text=True)
-    assert result.returncode != 0 and "is not the one it ran with (sha256" in result.stderr
+    assert result.returncode != 0 and "nothing under" in result.stderr
+    assert "is not the one it ran with (sha256" in result.stderr
     assert "Traceback" not in result.stderr
 
 
