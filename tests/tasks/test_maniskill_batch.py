@@ -111,3 +111,15 @@ def test_gpu_scene_envs_start_where_the_per_env_simulators_do():
         torch.testing.assert_close(gpu.reset(), per_env.reset(), atol=1e-4, rtol=0)
         trace = _trace(gpu, 12)  # steps with envs left out, a renewal, explicit seeds: it runs
         assert all(torch.isfinite(t).all() for t in trace if torch.is_tensor(t))
+
+
+def test_the_engine_refuses_a_sim_backend_it_cannot_run_before_any_work():
+    from methods.engine import EngineConfig
+
+    with pytest.raises(ValueError, match="sim_backend must be one of cpu, gpu, cpu_batched"):
+        EngineConfig(sim_backend="isaac")
+    with pytest.raises(ValueError, match="env_workers must be 0"):
+        EngineConfig(sim_backend="cpu_batched", env_workers=2)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA device"):
+            EngineConfig(sim_backend="gpu")
