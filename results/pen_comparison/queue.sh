@@ -20,9 +20,10 @@ MODIFIED=$CACHE/c5e2f7499b58/checkpoints/step250.pt
 SHARED="--set sac.learning_starts=2000 --set sac.critic_layer_norm=True --set sac.actor_lr=3e-4 --set sac.critic_lr=3e-4 --set engine.threads=1"
 cd "$CODE"
 plain() {  # plain METHODS SEEDS
+  local pd=""  # Policy Decorator's own settings, only where it runs (bench refuses a method's --set without it)
+  [[ $1 == *policy_decorator* ]] && pd="--set policy_decorator:method.alpha=0.3 --set policy_decorator:method.H=20000"
   $PY -m bench.cli run --methods "$1" --tasks adroit/Pen --base mlp --seeds "$2" --steps 100000 \
-    --base-ckpt adroit/Pen="$PLAIN" --demos adroit/Pen="$DEMOS" $SHARED \
-    --set policy_decorator:method.alpha=0.3 --set policy_decorator:method.H=20000 --out "$HERE" --jobs 1
+    --base-ckpt adroit/Pen="$PLAIN" --demos adroit/Pen="$DEMOS" $SHARED $pd --out "$HERE" --jobs 1
 }
 modified() {
   $PY -m bench.cli run --methods "$1" --tasks adroit/Pen --base mlp --variant modified --seeds "$2" --steps 100000 \
