@@ -225,7 +225,8 @@ def eval_grid(totals: list[int], every: int) -> list[int]:
 
 class RunLock:
     """An exclusive OS lock on a run directory, held for the life of the writing process (a
-    killed holder releases it). A second writer gets one line naming the holder."""
+    killed holder releases it). A second writer gets one line naming the holder; the new holder
+    removes the temp files a killed writer left (``atomic_write``'s, never renamed)."""
 
     def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / LOCK
@@ -247,6 +248,8 @@ class RunLock:
                             "since": time.strftime("%Y-%m-%dT%H:%M:%S")}))
         f.flush()
         self._file = f
+        for stale in self.path.parent.glob(".*.tmp"):  # a killed writer's half of an atomic write
+            stale.unlink(missing_ok=True)
         return self
 
     def release(self) -> None:

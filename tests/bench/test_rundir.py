@@ -93,8 +93,10 @@ def test_one_writer_per_run_directory(tmp_path):
         holder.kill()  # kill -9: the OS releases the lock
         holder.wait()
     assert rundir.holder(run_dir) is None
+    (run_dir / f".run.json.{holder.pid}.tmp").write_text("{")  # a killed writer's unrenamed temp file
     with rundir.RunLock(run_dir):
         assert rundir.is_held(run_dir)
+        assert [p.name for p in run_dir.iterdir()] == [rundir.LOCK]  # the next holder removes it
         (run_dir / "eval.csv").write_text("env_step\n")
     assert sorted(p.name for p in run_dir.iterdir()) == sorted([rundir.LOCK, "eval.csv"])  # kept
 
