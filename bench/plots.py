@@ -46,6 +46,10 @@ def _save(fig, out: Path, name: str) -> list[Path]:
     return paths
 
 
+def _tasks(n: int) -> str:
+    return f"{n} task" + ("" if n == 1 else "s")
+
+
 def _label(method: str, variant: str, many_variants: bool) -> str:
     return f"{method} ({variant})" if many_variants else method
 
@@ -281,12 +285,12 @@ def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: in
     per_method = pd.Series([m for m, _, _ in algos]).value_counts()  # score_arrays' names -> the curves' colours
     label_of = {(m if per_method[m] == 1 else f"{m}/{v}"): label for m, v, label in algos}
     colors = {n: palette.get(label_of.get(n), "0.5") for n in names}
-    paths = _save(_intervals_figure(final, names, colors, f"{len(tasks)} tasks", reps, cache_dir), out, "aggregate")
+    paths = _save(_intervals_figure(final, names, colors, _tasks(len(tasks)), reps, cache_dir), out, "aggregate")
     suites = sorted({t.split("/")[0] for t in tasks})
     for suite in suites if len(suites) > 1 else []:  # per benchmark suite too, as the paper reports
         columns = [i for i, t in enumerate(tasks) if t.startswith(suite + "/")]
         per_suite = {n: scores[:, columns] for n, scores in final.items()}
-        paths += _save(_intervals_figure(per_suite, names, colors, f"{suite}, {len(columns)} tasks", reps, cache_dir),
+        paths += _save(_intervals_figure(per_suite, names, colors, f"{suite}, {_tasks(len(columns))}", reps, cache_dir),
                        out, f"aggregate_{suite}")
 
     curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)

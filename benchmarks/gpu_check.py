@@ -15,7 +15,9 @@
    checks that the GPU scene's envs start where the CPU's per-env simulators do).
 
 It prints the device, the GPU and the CPU, and exits non-zero if a check fails. Without CUDA it
-says so and exits 2.
+says so and exits 2. ``--dry-run`` runs the same script on a machine without a GPU, each GPU part
+replaced by its CPU stand-in (``engine.device=cpu``; ``engine.sim_backend=cpu_batched``, one env
+per scene), with short runs: it checks the script itself before GPU time is spent on it.
 """
 
 from __future__ import annotations
@@ -30,15 +32,17 @@ from pathlib import Path
 import torch
 from hardware import cpu_isa
 
+DOOR_DEMOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "adroit" / "door_human_25.npz"
 TOLERANCE = 0.25  # relative, on each first-row loss mean (hundreds of updates each)
 
 
-def _run(task: str, base: str, device: str, steps: int, extra: list[str], base_ckpt: str | None) -> tuple[dict, Path]:
+def _run(task: str, base: str, device: str, steps: int, extra: list[str], base_ckpt: str | None,
+         demos: str | None = None) -> tuple[dict, Path]:
     from bench.training import train_online
 
     out = Path(tempfile.mkdtemp()) / f"{task.replace('/', '_')}_{device}"
     summary = train_online(task, "policy_decorator", base, steps=steps, out=out, base_checkpoint=base_ckpt,
-                           overrides=[f"engine.device={device}", *extra], progress=False)
+                           demos=demos, overrides=[f"engine.device={device}", *extra], progress=False)
     return summary, out
 
 
@@ -53,27 +57,38 @@ def _first_losses(run: Path) -> dict[str, float]:
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--door-ckpt", default=None, help="an MLP Door base (default: trained now, quick profile)")
+    parser.add_argument("--door-demos", default=str(DOOR_DEMOS) if DOOR_DEMOS.exists() else None,
+                        help="Door demos for that base, for machines without network (default: the shared "
+                             "door_human_25.npz where it is beside the checkout, else Minari's download)")
     parser.add_argument("--stackcube-ckpt", default=None, help="a BeT StackCube base (default: trained now)")
     parser.add_argument("--stackcube-steps", type=int, default=8000)
     parser.add_argument("--workers", type=int, default=4)
     parser.add_argument("--gpu-envs", type=int, default=256, help="envs in the GPU simulation's scene")
+    parser.add_argument("--dry-run", action="store_true", help="the CPU stand-ins of the GPU parts, short runs")
     args = parser.parse_args()
     machine = cpu_isa()
     print(f"CPU: {machine['cpu']} ({', '.join(machine['isa'])}); torch {torch.__version__}", flush=True)
-    if not torch.cuda.is_available():
-        print("no CUDA device: torch sees none, so there is nothing to check here", flush=True)
+    cuda, gpu_backend = "cuda", "gpu"
+    if args.dry_run:
+        cuda, gpu_backend, args.gpu_envs, args.workers = "cpu", "cpu_batched", 1, min(args.workers, 2)
+        args.stackcube_steps = min(args.stackcube_steps, 2500)
+        print("dry run: the GPU parts on their CPU stand-ins (numbers are not the GPU's)", flush=True)
+    elif not torch.cuda.is_available():
+        print("no CUDA device: torch sees none, so there is nothing to check here (--dry-run checks the script)",
+              flush=True)
         return 2
-    print(f"GPU: {torch.cuda.get_device_name()} ({torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB)",
-          flush=True)
+    else:
+        print(f"GPU: {torch.cuda.get_device_name()} "
+              f"({torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB)", flush=True)
     failures = []
 
     tiny = ["sac.batch_size=256", "sac.learning_starts=500", "engine.num_envs=4", "engine.eval_every=1500",
             "engine.eval_episodes=4", "engine.log_every=1000"]
     door = {}
-    for device in ("cpu", "cuda"):
-        door[device] = _run("adroit/Door", "mlp", device, 1500, tiny, args.door_ckpt)
-        print(f"Door {device}: {door[device][0]['env_steps_per_s']} env-steps/s, recorded device "
-              f"{door[device][0].get('device')}", flush=True)
+    for label, device in (("cpu", "cpu"), ("cuda", cuda)):
+        door[label] = _run("adroit/Door", "mlp", device, 1500, tiny, args.door_ckpt, args.door_demos)
+        print(f"Door {label}: {door[label][0]['env_steps_per_s']} env-steps/s, recorded device "
+              f"{door[label][0].get('device')}", flush=True)
     (cpu, cpu_dir), (gpu, gpu_dir) = door["cpu"], door["cuda"]
     if cpu["base_success"] != gpu["base_success"]:
         failures.append(f"step-0 evaluations differ: {cpu['base_success']} vs {gpu['base_success']}")
@@ -85,11 +100,13 @@ def main() -> int:
             failures.append(f"{key} {value:.4g} vs {gpu_losses[key]:.4g}")
 
     cpu_sim = ["engine.num_envs=16", f"engine.env_workers={args.workers}"]
-    gpu_sim = ["engine.sim_backend=gpu", f"engine.num_envs={args.gpu_envs}", "engine.eval_envs=4"]
-    common = ["engine.eval_every=100000", "engine.eval_episodes=4", "sac.learning_starts=2000"]
-    for device, sim in (("cpu", cpu_sim), ("cuda", cpu_sim), ("cuda", gpu_sim)):
-        torch.cuda.reset_peak_memory_stats()
-        label = f"StackCube learner {device}, {'GPU' if sim is gpu_sim else 'CPU'} simulation"
+    gpu_sim = [f"engine.sim_backend={gpu_backend}", f"engine.num_envs={args.gpu_envs}",
+               f"engine.eval_envs={min(4, args.gpu_envs)}"]
+    common = ["engine.eval_every=100000", "engine.eval_episodes=4", f"sac.learning_starts={args.stackcube_steps // 4}"]
+    for device, sim in (("cpu", cpu_sim), (cuda, cpu_sim), (cuda, gpu_sim)):
+        if not args.dry_run:
+            torch.cuda.reset_peak_memory_stats()
+        label = f"StackCube learner {device}, {gpu_backend if sim is gpu_sim else 'CPU'} simulation"
         try:
             summary, _ = _run("maniskill/StackCube", "bet", device, args.stackcube_steps, [*common, *sim],
                               args.stackcube_ckpt)
@@ -97,7 +114,7 @@ def main() -> int:
             failures.append(f"{label}: {error}")
             print(f"{label}: FAILED {error}", flush=True)
             continue
-        memory = torch.cuda.max_memory_allocated() / 2**20
+        memory = 0.0 if args.dry_run else torch.cuda.max_memory_allocated() / 2**20
         print(f"{label}: {summary['env_steps_per_s']} env-steps/s (evaluation excluded), "
               f"{summary['wall_time']} s wall, GPU peak {memory:.0f} MiB", flush=True)
     tests = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
