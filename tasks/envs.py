@@ -78,6 +78,34 @@ class StepResult:
         return self.terminated | self.truncated
 
 
+class EpisodeTally:
+    """One env's episode bookkeeping under the contract: sparse success reward, the end at first
+    success (unless ``terminate_on_success`` is off) or at the horizon, and the episode record.
+    ``TaskEnv`` keeps one; a batched simulator (``tasks.maniskill_batch``) one per env."""
+
+    def __init__(self, horizon: int, terminate_on_success: bool = True):
+        self.horizon, self.terminate_on_success = horizon, terminate_on_success
+        self.reset()
+
+    def reset(self) -> None:
+        self.t, self.success_once, self.episode_return = 0, False, 0.0
+
+    def step(self, success: bool) -> tuple[float, bool, bool, dict]:
+        """(reward, terminated, truncated, info with ``success``, ``success_once`` and, at the
+        episode's end, ``episode``) of one step whose task reported ``success``."""
+        self.t += 1
+        self.success_once |= success
+        reward = float(success)
+        self.episode_return += reward
+        terminated = success and self.terminate_on_success
+        truncated = not terminated and self.t >= self.horizon
+        info = {"success": success, "success_once": self.success_once}
+        if terminated or truncated:
+            info["episode"] = dict(success_once=self.success_once, success_at_end=success,
+                                   episode_return=self.episode_return, length=self.t, truncated=truncated)
+        return reward, terminated, truncated, info
+
+
 def episode_seed(seed: int, env_index: int, episode: int) -> int:
     """A well-mixed 31-bit seed for episode ``episode`` of env ``env_index`` under ``seed``."""
     return int(np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0] >> 1)
@@ -120,9 +148,7 @@ class TaskEnv(gym.Env):
             self.observation_space = gym.spaces.Dict(
                 {"state": state, "rgb": gym.spaces.Box(0, 255, self.suite.IMAGE_SHAPE, np.uint8)})
         self.action_space = self.sim.action_space
-        self._t = 0
-        self._success_once = False
-        self._return = 0.0
+        self._tally = EpisodeTally(self.horizon, terminate_on_success)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -130,7 +156,7 @@ class TaskEnv(gym.Env):
             # Unseeded resets follow our RNG, so they repeat after reset(seed) on every simulator.
             seed = int(self.np_random.integers(2**31))
         obs, info = self.sim.reset(seed=seed, options=options)
-        self._t, self._success_once, self._return = 0, False, 0.0
+        self._tally.reset()
         return self._observe(obs), dict(info)
 
     def _observe(self, obs):
@@ -142,17 +168,8 @@ class TaskEnv(gym.Env):
 
     def step(self, action):
         obs, _, _, _, info = self.sim.step(action)
-        success = bool(info["success"])
-        self._t += 1
-        self._success_once |= success
-        reward = float(success)
-        self._return += reward
-        terminated = success and self.terminate_on_success
-        truncated = not terminated and self._t >= self.horizon
-        info = dict(info, success=success, success_once=self._success_once)
-        if terminated or truncated:
-            info["episode"] = dict(success_once=self._success_once, success_at_end=success,
-                                   episode_return=self._return, length=self._t, truncated=truncated)
+        reward, terminated, truncated, contract = self._tally.step(bool(info["success"]))
+        info = dict(info, **contract)
         return self._observe(obs), reward, terminated, truncated, info
 
     def close(self) -> None:

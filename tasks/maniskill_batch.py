@@ -11,8 +11,8 @@ differ from one simulator per env and are handled here:
   with one simulator per env (and on the CPU backend, one env, it is the same episode to the bit);
 - steps: a scene steps every env, so the envs left out of a step (an action chunk's envs whose
   episode ended mid-chunk) get a zero action and are put back into their state from before it;
-- the episode bookkeeping ``TaskEnv`` does per env (sparse success reward, success once, return,
-  length, the horizon) is done here for the batch.
+- the episode bookkeeping ``TaskEnv`` does per env (``tasks.envs.EpisodeTally``: sparse success
+  reward, success once, return, length, the horizon) is kept here, one tally per env.
 
 ``physx_cuda`` is ManiSkill's GPU simulation; ``physx_cpu`` holds one env per process
 (ManiSkill's limit), which is how this machine-independent code is tested without a GPU.
@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from tasks.envs import EpisodeTally
 from tasks.errors import BenchError
 from tasks.registry import TaskSpec
 
@@ -54,9 +55,7 @@ class ManiSkillBatch:
         self.terminate_on_success, self.model_split = terminate_on_success, model_split
         self.env = self._make()
         self.device = self.env.unwrapped.device
-        self._t = np.zeros(num_envs, np.int64)
-        self._success_once = np.zeros(num_envs, bool)
-        self._return = np.zeros(num_envs, np.float64)
+        self._tallies = [EpisodeTally(spec.horizon, terminate_on_success) for _ in range(num_envs)]
 
     def _make(self):
         from tasks.maniskill import make_batched_env
@@ -72,7 +71,7 @@ class ManiSkillBatch:
             obs, _ = self.env.reset(seed=[int(seed)] * self.num_envs,
                                     options={"env_idx": torch.tensor([int(i)], device=self.device)})
             rows[i] = obs[i].cpu().numpy()
-            self._t[i], self._success_once[i], self._return[i] = 0, False, 0.0
+            self._tallies[i].reset()
         return [rows[i] for i in indices]
 
     def step(self, indices, actions: np.ndarray) -> list[tuple]:
@@ -85,21 +84,7 @@ class ManiSkillBatch:
         if before is not None:
             self.env.unwrapped.set_state_dict(before, torch.tensor(resting, device=self.device))
         obs, success = obs.cpu().numpy(), info["success"].cpu().numpy().astype(bool)
-        results = []
-        for i in indices:
-            self._t[i] += 1
-            self._success_once[i] |= success[i]
-            reward = float(success[i])
-            self._return[i] += reward
-            terminated = bool(success[i]) and self.terminate_on_success
-            truncated = not terminated and self._t[i] >= self.spec.horizon
-            step_info = dict(success=bool(success[i]), success_once=bool(self._success_once[i]))
-            if terminated or truncated:
-                step_info["episode"] = dict(success_once=bool(self._success_once[i]), success_at_end=bool(success[i]),
-                                            episode_return=float(self._return[i]), length=int(self._t[i]),
-                                            truncated=truncated)
-            results.append((obs[i].copy(), reward, terminated, truncated, step_info))
-        return results
+        return [(obs[i].copy(), *self._tallies[i].step(bool(success[i]))) for i in indices]
 
     def renew(self) -> None:
         # One CPU scene is rebuilt, as the per-env simulators are at a checkpoint (exact resumes);
