@@ -156,6 +156,12 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
                                      and getattr(config.method, "offline_ratio", 0)):
         raise BenchError(f"{method} with backbone=ppo: PPO learns on-policy from its own rollouts "
                          "(no n-step rows, relabelled episodes or demo batches)")
+    if config.engine.eval_worker and cls.evaluation_steers_training:
+        raise BenchError(f"engine.eval_worker=True: {method}'s evaluations steer its training, so they cannot "
+                         "run beside it (leave engine.eval_worker off)")
+    if config.engine.eval_worker and config.obs_mode != "state":
+        raise BenchError(f"engine.eval_worker=True forks the run, and renderers do not survive a fork: "
+                         f"it needs obs_mode=state (this run: {config.obs_mode})")
     if config.base_rollout not in (None, "eval", "dropout"):
         raise BenchError(f"--set base_rollout={config.base_rollout}: expected eval or dropout")
     if config.sac.buffer_size is not None and config.sac.buffer_size < config.engine.num_envs:

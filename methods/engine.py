@@ -45,6 +45,7 @@ from typing import Protocol
 import torch
 
 from methods.evaluation import EvalResult, evaluate
+from methods.forked import ForkedWorker
 from methods.method import EVAL, EVAL_BASE, EXPLORE, WARMUP, Method
 from methods.offline import mc_returns
 from methods.ppo import PPOAgent, PPOConfig
@@ -104,6 +105,12 @@ class EngineConfig:
             code on ManiSkill's CPU simulation (one env per scene: for tests).
         compile: ``torch.compile`` the off-policy update (compiles for tens of seconds first; fused
             elementwise ops round differently, so it is an option, off by default).
+        eval_worker: run the evaluations in a forked copy of the run while training goes on (for
+            a spare core: ``methods.forked``), with the same episodes, seeds and numbers; each
+            row is written when its result comes in, at the latest at the next checkpoint. It
+            needs ``threads=1`` (a forked child runs one torch thread, and one thread is what
+            makes its numbers the in-process ones), a CPU device and in-process simulators; a
+            method whose evaluations steer training (JSRL's curriculum) refuses it.
     """
 
     total_steps: int | None = None
@@ -122,6 +129,7 @@ class EngineConfig:
     env_workers: int = 0
     sim_backend: str = "cpu"
     compile: bool = False
+    eval_worker: bool = False
 
     def __post_init__(self):
         resolve_device(self.device)  # a clear error before any work
@@ -133,6 +141,13 @@ class EngineConfig:
             raise ValueError(f"sim_backend=gpu (ManiSkill's GPU simulation): torch {torch.__version__} sees no CUDA device")
         if self.sim_backend != "cpu" and self.env_workers:
             raise ValueError(f"sim_backend={self.sim_backend} steps one batched scene: env_workers must be 0")
+        if self.eval_worker:
+            if self.threads != 1:
+                raise ValueError(f"eval_worker=True needs threads=1 (got {self.threads}): a forked evaluation runs "
+                                 "one torch thread, which gives the in-process numbers only at one thread")
+            if self.env_workers or self.sim_backend != "cpu" or resolve_device(self.device).type != "cpu":
+                raise ValueError("eval_worker=True forks the run: it needs device=cpu, env_workers=0 and "
+                                 "sim_backend=cpu (CUDA, worker pipes and a batched scene do not survive a fork)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",
@@ -278,8 +293,15 @@ class Engine:
         self.window = self._new_window()
         self._wall_before = 0.0
         self._last_cut = -1
+        if cfg.eval_worker and method.evaluation_steers_training:
+            raise ValueError(f"eval_worker: {method.name}'s evaluations steer its training")
+        self._worker: ForkedWorker | None = None  # the evaluations beside training (engine.eval_worker)
+        self._awaiting: list[tuple[dict, str, float]] = []  # (row so far, policy, wall time sent) per evaluation
+        self._wall_of_last_row = 0.0
 
     def close(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
         self.env.close()
         if self.eval_env is not self.env:
             self.eval_env.close()
@@ -305,6 +327,7 @@ class Engine:
             self.store_transition(transition, next_keys, done)
             self._record_episodes(episodes)
             self.update()
+            self.collect_evaluations(wait=False)
             if c.env_steps >= c.next_log:
                 self.log_row()
                 c.next_log += self.cfg.log_every
@@ -524,7 +547,10 @@ class Engine:
         if self.ppo is not None and len(self.buffer):  # the rollout's last row of each env ends its episode
             self.buffer.data["episode_end"][len(self.buffer) - self.env.num_envs:len(self.buffer)] = 1.0
         for env in {id(self.env): self.env, id(self.eval_env): self.eval_env}.values():
-            env.renew()  # fresh simulators, as a resumed run has
+            if env is self.eval_env and self._worker is not None:
+                self._worker.submit(("renew",))  # the worker's evaluation envs are the ones in use
+            else:
+                env.renew()  # fresh simulators, as a resumed run has
         self.obs = self.env.restart(list(range(self.env.num_envs)))
         self.method.after_decision(self.obs, final_obs, done)
         self._last_cut = self.count.env_steps
@@ -539,19 +565,66 @@ class Engine:
         return result
 
     def evaluate_row(self, grid_step: int) -> None:
+        """The reported evaluation at ``grid_step``: here, or with ``eval_worker`` in the forked
+        evaluation worker while training goes on (its row is written when the result comes in)."""
         base_alone = grid_step == 0 and self.method.base_at_step0
-        result = self.evaluate(EVAL_BASE if base_alone else EVAL)
-        extra = self.method.on_eval(result, grid_step, self.evaluate)
+        mode = EVAL_BASE if base_alone else EVAL
         c = self.count
-        row = {"env_step": grid_step, "env_steps_actual": c.env_steps, "decisions": c.decisions,
-               "updates": c.updates, "wall_time": round(self._wall(), 2),
-               "policy": "base" if base_alone else "learned", **result.metrics(), **extra}
+        row = {"env_step": grid_step, "env_steps_actual": c.env_steps, "decisions": c.decisions, "updates": c.updates}
+        policy = "base" if base_alone else "learned"
+        if not self.cfg.eval_worker or not self.method.learns:
+            result, extra = self._evaluation(mode, grid_step)
+            self._write_row(row, policy, self._wall(), result, extra)
+            return
+        if self._worker is None:  # forked at the first evaluation: its eval envs are the run's, unused so far
+            self._worker = ForkedWorker(self._serve_evaluation)
+        agent = self.acting_agent.state_dict() if self.acting_agent is not None else None
+        self._worker.submit(("evaluate", mode, grid_step, agent, self.method.state_dict()))
+        self._awaiting.append((row, policy, self._wall()))
+
+    def _evaluation(self, mode: str, grid_step: int) -> tuple[EvalResult, dict]:
+        result = self.evaluate(mode)
+        return result, self.method.on_eval(result, grid_step, self.evaluate)
+
+    def _serve_evaluation(self, request: tuple):
+        """In the evaluation worker: evaluate the run's policy as it was when the request was
+        sent (its weights and method state, as a resume restores them; the evaluation state,
+        the base's histories and RNG, is the worker's own, carried from one evaluation to the
+        next as in the run), or renew the evaluation envs as the run does at its checkpoints."""
+        if request[0] == "renew":
+            self.eval_env.renew()
+            return None
+        _, mode, grid_step, agent, method_state = request
+        own = self.method.eval_state()
+        self.method.load_state_dict(method_state)
+        self.method.load_eval_state(own)
+        if agent is not None:
+            self.acting_agent.load_state_dict(agent)
+        before = self.seconds["eval"]
+        result, extra = self._evaluation(mode, grid_step)
+        return result, extra, self.seconds["eval"] - before, self.method.eval_state()
+
+    def collect_evaluations(self, wait: bool = True) -> None:
+        """Write the rows of the worker's evaluations that are in (``wait``: of all of them)."""
+        while self._worker is not None and self._worker.pending and (wait or self._worker.done()):
+            reply = self._worker.reply()
+            if reply is None:  # a renewal
+                continue
+            result, extra, seconds, eval_state = reply
+            self.method.load_eval_state(eval_state)  # what the checkpoint saves
+            self.seconds["eval"] += seconds
+            row, policy, sent = self._awaiting.pop(0)
+            self._write_row(row, policy, max(sent, self._wall_of_last_row) + seconds, result, extra)
+
+    def _write_row(self, row: dict, policy: str, wall: float, result: EvalResult, extra: dict) -> None:
+        self._wall_of_last_row = wall
+        row = {**row, "wall_time": round(wall, 2), "policy": policy, **result.metrics(), **extra}
         self.eval_rows.append(row)
         self.store.write_evals(self.eval_rows)
-        self._tensorboard("eval", grid_step, {**result.metrics(), **extra})
+        self._tensorboard("eval", row["env_step"], {**result.metrics(), **extra})
         if self.progress:
             base = self.eval_rows[0]["success_once"]
-            print(f"[{self.label}] step {grid_step}/{self.cfg.total_steps}: success {row['success_once']:.2f} "
+            print(f"[{self.label}] step {row['env_step']}/{self.cfg.total_steps}: success {row['success_once']:.2f} "
                   f"(step 0: {base:.2f}), {self._sps():.0f} env-steps/s", file=sys.stderr, flush=True)
 
     def _evaluate_frozen(self) -> dict:
@@ -620,6 +693,7 @@ class Engine:
     # ---- checkpoints --------------------------------------------------------------------------
     def checkpoint(self, cut: bool = True) -> None:
         """Cut the training episodes (a resume restarts them) and save everything a resume needs."""
+        self.collect_evaluations()  # their rows and the evaluation state belong in the checkpoint
         if cut:
             self._cut_episodes()
         agent = self.agent

@@ -21,6 +21,7 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``backbones`` | the RL cores the method runs on (``("sac",)``; Policy Decorator and Residual RL also ``"ppo"``, ``--set backbone=ppo``) |
 | ``image_obs`` | can run on image observations (``obs_mode=rgb``): it reads the observation only as a vector (the frozen encoder's embedding, or with ``rl_encoder=drq`` the raw rows its agent encodes) and never reaches into the base's own inputs (default False; the base alone, Policy Decorator, Residual RL and JSRL: True) |
 | ``refuses_base(arch)`` (classmethod) | why the method cannot run on a base of that architecture (None: it can), checked before any work |
+| ``evaluation_steers_training`` | ``on_eval`` changes what training does (JSRL's curriculum): evaluations cannot run beside training (``engine.eval_worker``) |
 | ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
 
 **Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
@@ -45,6 +46,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``train_metrics()`` | each training-log row | dict of floats |
 | ``resolved()`` | once, recorded in run.json | the option values actually used (defaults looked up) |
 | ``state_dict()`` / ``load_state_dict(state)`` | checkpoints | tensors and plain values |
+| ``eval_state()`` / ``load_eval_state(state)`` | with ``engine.eval_worker``: what an evaluation changes that the next one starts from (the evaluation base's histories and RNG): the evaluation worker keeps its own, and hands it back with each result for the checkpoint | tensors and plain values |
 
 Sizes the engine builds networks and buffer from: ``actor_in_dim``, ``actor_out_dim``,
 ``critic_action_dim`` and ``extra_fields()`` (``{name: width}`` of the extras ``act`` and
@@ -155,6 +157,7 @@ class Method:
     random_warmup: ClassVar[bool] = True
     backbones: ClassVar[tuple[str, ...]] = ("sac",)
     image_obs: ClassVar[bool] = False
+    evaluation_steers_training: ClassVar[bool] = False
 
     def __init__(self, cfg, ctx: MethodContext):
         self.cfg, self.ctx = cfg, ctx
@@ -296,6 +299,12 @@ class Method:
     def load_state_dict(self, state: dict) -> None:
         pass
 
+    def eval_state(self) -> dict:
+        return {}
+
+    def load_eval_state(self, state: dict) -> None:
+        pass
+
 
 class BasePolicyMethod(Method):
     """A method that owns a frozen base policy: one for the training envs, one for the
@@ -345,6 +354,13 @@ class BasePolicyMethod(Method):
     def load_state_dict(self, state: dict) -> None:
         self.base.load_state_dict(state["base"])
         self.eval_base.load_state_dict(state["eval_base"])
+
+    def eval_state(self) -> dict:
+        return {"eval_base": self.eval_base.state_dict(), "eval_base_seconds": self.eval_base.compute_seconds}
+
+    def load_eval_state(self, state: dict) -> None:
+        self.eval_base.load_state_dict(state["eval_base"])
+        self.eval_base.compute_seconds = state["eval_base_seconds"]
 
 
 class ResidualMethod(BasePolicyMethod):

@@ -131,3 +131,10 @@ class DIPO(BasePolicyMethod):
         super().load_state_dict(state)
         self.memory.load_state_dict(state["memory"])
         self.eval_generator.set_state(state["eval_generator"])
+
+    def eval_state(self) -> dict:
+        return {**super().eval_state(), "eval_generator": self.eval_generator.get_state()}
+
+    def load_eval_state(self, state: dict) -> None:
+        super().load_eval_state(state)
+        self.eval_generator.set_state(state["eval_generator"])

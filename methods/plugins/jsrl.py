@@ -41,6 +41,7 @@ class JSRLConfig:
 class JSRL(BasePolicyMethod):
     name = "jsrl"
     image_obs = True
+    evaluation_steers_training = True  # the curriculum moves on the evaluations' success
     Config = JSRLConfig
     description = "Jump-Start RL: the base guides the first h steps, a new SAC policy the rest"
     eval_metrics = ("jsrl_h", "jsrl_combined_success")

@@ -1,0 +1,172 @@
+"""``engine.eval_worker``: evaluations in a forked copy of the run while training goes on, with
+the numbers of evaluations in the run (every method that allows it, on stochastic bases too,
+whose evaluation RNG must come back from the fork), and the refusals."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from bench.rundir import RunFiles
+from bench.training import resolve
+from methods.engine import EngineConfig
+from methods.forked import ForkedWorker
+from tasks.errors import BenchError
+from tests.methods.test_device import CASES
+from tests.methods.test_online import DOOR, TINY, _bench, _comparable, _logged_step, engine_for, read_csv, tiny_base
+from tests.methods.test_rlpd import record_door
+
+# one method of each evaluation path: a residual on a deterministic and on a stochastic base
+# (whose evaluation RNG must come back from the fork), the fine-tuned base (as RLPD, Cal-QL and
+# ROT evaluate), FISH's VINN on a BeT base, DIPO's own sampler, PPO; and a ManiSkill task
+# (SAPIEN's simulator in the fork)
+WORKER_CASES = {name: CASES[name] for name in ("policy_decorator", "sac_finetune", "fish", "dipo",
+                                                "policy_decorator+ppo")}
+WORKER_CASES["policy_decorator+diffusion"] = ({"arch": "diffusion", **CASES["dipo"][0]}, False)
+WORKER_CASES["policy_decorator+stackcube"] = ({"task": "maniskill/StackCube"}, False)
+
+
+def _timing(key) -> bool:
+    return isinstance(key, str) and (key in ("sps", "wall_time", "wall", "seconds") or key.endswith("_seconds"))
+
+
+def _assert_same(a, b, where="checkpoint"):
+    """Equal to the bit, timing left out."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        if _timing(a.get("key")):  # a training-log row of a timing value
+            return
+        for key in a:
+            if not _timing(key):
+                _assert_same(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+def _run(tmp_path, name, worker: bool):
+    kwargs, needs_demos = WORKER_CASES[name]
+    kwargs = dict(kwargs)
+    overrides = [*kwargs.pop("overrides", []), "sac.learning_starts=100", "sac.batch_size=16",
+                 "engine.eval_every=200", f"engine.eval_worker={worker}"]
+    method = name.split("+")[0]
+    engine = engine_for(tmp_path, method, overrides, steps=400, demos=record_door()[0] if needs_demos else None,
+                        **kwargs)
+    try:
+        engine.run()
+    finally:
+        engine.close()
+    run = RunFiles(tmp_path / "run")
+    evals = [{k: v for k, v in r.items() if k != "wall_time"} for r in read_csv(tmp_path / "run" / "eval.csv")]
+    return run.load_checkpoint(), evals
+
+
+@pytest.mark.parametrize("name", list(WORKER_CASES))
+def test_forked_evaluations_give_the_in_process_numbers(name, tmp_path):
+    in_process, evals = _run(tmp_path / "here", name, worker=False)
+    forked, forked_evals = _run(tmp_path / "forked", name, worker=True)
+    assert [int(r["env_step"]) for r in forked_evals] == [0, 200, 400]  # every row, in order
+    assert forked_evals == evals
+    _assert_same(in_process, forked)  # weights, optimisers, RNGs, the evaluation base's state, the logs
+
+
+def _handle(request):
+    kind, value = request
+    if kind == "sleep":
+        time.sleep(value)
+        return os.getpid()
+    if kind == "count":  # the child keeps its state from one request to the next
+        _handle.calls = getattr(_handle, "calls", 0) + 1
+        return _handle.calls
+    if kind == "exit":
+        os._exit(value)
+    raise KeyError(value)
+
+
+def test_the_worker_runs_beside_the_parent_in_order_and_its_errors_come_back():
+    worker = ForkedWorker(_handle)
+    try:
+        start = time.perf_counter()
+        worker.submit(("sleep", 0.5))
+        assert not worker.done() and time.perf_counter() - start < 0.3  # the parent went on
+        for _ in range(3):
+            worker.submit(("count", None))
+        assert worker.reply() not in (None, os.getpid())
+        assert [worker.reply() for _ in range(3)] == [1, 2, 3] and not worker.pending
+        assert getattr(_handle, "calls", 0) == 0  # the parent's own state is untouched
+        worker.submit(("fail", "no such env"))
+        with pytest.raises(RuntimeError, match="KeyError: 'no such env'"):
+            worker.reply()
+        worker.submit(("count", None))
+        assert worker.reply() == 4  # an error leaves the worker serving
+        worker.submit(("exit", 3))
+        with pytest.raises(RuntimeError, match="died .exit code 3"):
+            worker.reply()
+    finally:
+        worker.close()
+
+
+@pytest.mark.parametrize("setting, message", [
+    ({"threads": 2}, "needs threads=1"),
+    ({"threads": None}, "needs threads=1"),
+    ({"threads": 1, "env_workers": 2}, "env_workers=0"),
+    ({"threads": 1, "sim_backend": "cpu_batched"}, "sim_backend=cpu"),
+])
+def test_eval_worker_refuses_what_does_not_survive_a_fork(setting, message):
+    with pytest.raises(ValueError, match=message):
+        EngineConfig(total_steps=100, eval_worker=True, **setting)
+
+
+def test_a_method_whose_evaluations_steer_training_refuses_the_eval_worker():
+    with pytest.raises(BenchError, match="jsrl's evaluations steer its training"):
+        resolve(DOOR, "jsrl", "mlp", overrides=["engine.threads=1", "engine.eval_worker=True"])
+    with pytest.raises(BenchError, match="obs_mode=state"):
+        resolve(DOOR, "policy_decorator", "mlp", overrides=["engine.threads=1", "engine.eval_worker=True",
+                                                           "obs_mode=rgb"])
+
+
+def _living(group: int) -> list[int]:
+    """The processes of a process group that are not zombies."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def test_a_killed_run_takes_its_worker_along_and_resumes_to_the_in_process_numbers(tmp_path):
+    common = ["train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)),
+              "--steps", "1200", "--set", "method.H=1000", *[x for o in TINY for x in ("--set", o)], "--json"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    whole = tmp_path / "whole"
+    subprocess.run(_bench(*common, "--out", str(whole)), check=True, env=env, capture_output=True)
+    forked = [*common, "--set", "engine.eval_worker=True", "--out", str(tmp_path / "cut")]
+    proc = subprocess.Popen(_bench(*forked), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while _logged_step(tmp_path / "cut") <= 600 and time.time() < deadline:  # past a checkpoint and the 600 evaluation
+        time.sleep(0.02)
+    assert len(_living(proc.pid)) == 2, "the run and its evaluation worker"
+    os.kill(proc.pid, signal.SIGKILL)  # the run alone: its worker must follow
+    proc.wait()
+    while _living(proc.pid) and time.time() < deadline + 10:
+        time.sleep(0.05)
+    assert not _living(proc.pid)
+    assert not (tmp_path / "cut" / "DONE").exists(), "killed before it finished"
+    subprocess.run(_bench(*forked), check=True, env=env, capture_output=True)
+    assert _comparable(tmp_path / "cut") == _comparable(whole)
