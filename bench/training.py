@@ -156,6 +156,8 @@ def resolve(task: str, method: str, base: str | None = "bet", seed: int = 0, pro
                                      and getattr(config.method, "offline_ratio", 0)):
         raise BenchError(f"{method} with backbone=ppo: PPO learns on-policy from its own rollouts "
                          "(no n-step rows, relabelled episodes or demo batches)")
+    if config.engine.eval_worker_refusal():
+        raise BenchError(config.engine.eval_worker_refusal())
     if config.engine.eval_worker and cls.evaluation_steers_training:
         raise BenchError(f"engine.eval_worker=True: {method}'s evaluations steer its training, so they cannot "
                          "run beside it (leave engine.eval_worker off)")

@@ -141,13 +141,6 @@ class EngineConfig:
             raise ValueError(f"sim_backend=gpu (ManiSkill's GPU simulation): torch {torch.__version__} sees no CUDA device")
         if self.sim_backend != "cpu" and self.env_workers:
             raise ValueError(f"sim_backend={self.sim_backend} steps one batched scene: env_workers must be 0")
-        if self.eval_worker:
-            if self.threads != 1:
-                raise ValueError(f"eval_worker=True needs threads=1 (got {self.threads}): a forked evaluation runs "
-                                 "one torch thread, which gives the in-process numbers only at one thread")
-            if self.env_workers or self.sim_backend != "cpu" or resolve_device(self.device).type != "cpu":
-                raise ValueError("eval_worker=True forks the run: it needs device=cpu, env_workers=0 and "
-                                 "sim_backend=cpu (CUDA, worker pipes and a batched scene do not survive a fork)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         for name in ("total_steps", "num_envs", "eval_every", "eval_episodes", "eval_envs",
@@ -155,6 +148,20 @@ class EngineConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+    def eval_worker_refusal(self) -> str | None:
+        """Why ``eval_worker`` cannot run with these settings (None: it can). Checked once every
+        setting is in (``--set`` order must not matter), by ``bench`` before any work and by the engine."""
+        if not self.eval_worker:
+            return None
+        if self.threads != 1:
+            return (f"engine.eval_worker=True needs engine.threads=1 (got {self.threads}): a forked evaluation runs "
+                    "one torch thread, which gives the in-process numbers only at one thread")
+        if self.env_workers or self.sim_backend != "cpu" or resolve_device(self.device).type != "cpu":
+            return ("engine.eval_worker=True forks the run: it needs engine.device=cpu, env_workers=0 and "
+                    "sim_backend=cpu (CUDA, worker pipes and a batched scene do not survive a fork)")
+        return None
 
 
 def resolve_device(name: str) -> torch.device:
@@ -293,6 +300,8 @@ class Engine:
         self.window = self._new_window()
         self._wall_before = 0.0
         self._last_cut = -1
+        if cfg.eval_worker_refusal():
+            raise ValueError(cfg.eval_worker_refusal())
         if cfg.eval_worker and method.evaluation_steers_training:
             raise ValueError(f"eval_worker: {method.name}'s evaluations steer its training")
         self._worker: ForkedWorker | None = None  # the evaluations beside training (engine.eval_worker)

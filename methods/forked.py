@@ -14,8 +14,10 @@ from __future__ import annotations
 import ctypes
 import os
 import pickle
+import queue
 import signal
 import sys
+import threading
 import traceback
 from collections.abc import Callable
 from multiprocessing.connection import Connection, Pipe
@@ -42,10 +44,23 @@ class ForkedWorker:
             os._exit(_serve(theirs, handle, parent))
         theirs.close()
         self.pid, self._conn = pid, mine
+        # requests go out from a thread: a busy child reads none, and a parent blocked writing to
+        # it while the child blocks writing its reply would be a deadlock
+        self._outbox: queue.Queue[bytes | None] = queue.Queue()
+        self._sender = threading.Thread(target=self._send_all, daemon=True)
+        self._sender.start()
 
     def submit(self, request: object) -> None:
-        self._conn.send_bytes(_dumps(request))
+        """Queue ``request``: pickled now (the values as they are now), sent when the child reads."""
+        self._outbox.put(_dumps(request))
         self.pending += 1
+
+    def _send_all(self) -> None:
+        while (data := self._outbox.get()) is not None:
+            try:
+                self._conn.send_bytes(data)
+            except OSError:  # the child is gone: reply() says how
+                return
 
     def done(self) -> bool:
         return self.pending > 0 and self._conn.poll()
@@ -64,15 +79,16 @@ class ForkedWorker:
 
     def close(self) -> None:
         """Stop the child (at once: a reply nobody will read is not waited for)."""
-        if self.pid is None:
-            return
-        try:
-            os.kill(self.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        os.waitpid(self.pid, 0)
+        if self.pid is not None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            os.waitpid(self.pid, 0)
+            self.pid = None
+        self._outbox.put(None)  # a sender blocked on the dead child's socket has had its error
+        self._sender.join(timeout=5)
         self._conn.close()
-        self.pid = None
 
     def _status(self) -> str:
         _, status = os.waitpid(self.pid, 0)

@@ -19,7 +19,16 @@ from methods.engine import EngineConfig
 from methods.forked import ForkedWorker
 from tasks.errors import BenchError
 from tests.methods.test_device import CASES
-from tests.methods.test_online import DOOR, TINY, _bench, _comparable, _logged_step, engine_for, read_csv, tiny_base
+from tests.methods.test_online import (
+    DOOR,
+    TINY,
+    _bench,
+    _comparable,
+    _logged_step,
+    engine_for,
+    read_csv,
+    tiny_base,
+)
 from tests.methods.test_rlpd import record_door
 
 # one method of each evaluation path: a residual on a deterministic and on a stochastic base
@@ -89,6 +98,8 @@ def _handle(request):
     if kind == "count":  # the child keeps its state from one request to the next
         _handle.calls = getattr(_handle, "calls", 0) + 1
         return _handle.calls
+    if kind == "echo":
+        return value
     if kind == "exit":
         os._exit(value)
     raise KeyError(value)
@@ -105,6 +116,16 @@ def test_the_worker_runs_beside_the_parent_in_order_and_its_errors_come_back():
         assert worker.reply() not in (None, os.getpid())
         assert [worker.reply() for _ in range(3)] == [1, 2, 3] and not worker.pending
         assert getattr(_handle, "calls", 0) == 0  # the parent's own state is untouched
+        # requests and replies far larger than a socket's buffer, sent while the child is busy:
+        # the parent does not block (nor deadlock against the child's reply)
+        big = [bytes([i]) * 8_000_000 for i in range(3)]
+        start = time.perf_counter()
+        worker.submit(("sleep", 0.5))
+        for payload in big:
+            worker.submit(("echo", payload))
+        assert time.perf_counter() - start < 0.4
+        worker.reply()
+        assert [worker.reply() for _ in big] == big
         worker.submit(("fail", "no such env"))
         with pytest.raises(RuntimeError, match="KeyError: 'no such env'"):
             worker.reply()
@@ -118,14 +139,17 @@ def test_the_worker_runs_beside_the_parent_in_order_and_its_errors_come_back():
 
 
 @pytest.mark.parametrize("setting, message", [
-    ({"threads": 2}, "needs threads=1"),
-    ({"threads": None}, "needs threads=1"),
+    ({"threads": 2}, "needs engine.threads=1"),
+    ({"threads": None}, "needs engine.threads=1"),
     ({"threads": 1, "env_workers": 2}, "env_workers=0"),
     ({"threads": 1, "sim_backend": "cpu_batched"}, "sim_backend=cpu"),
 ])
 def test_eval_worker_refuses_what_does_not_survive_a_fork(setting, message):
-    with pytest.raises(ValueError, match=message):
-        EngineConfig(total_steps=100, eval_worker=True, **setting)
+    assert message in EngineConfig(total_steps=100, eval_worker=True, **setting).eval_worker_refusal()
+    assert EngineConfig(total_steps=100, threads=1, eval_worker=True).eval_worker_refusal() is None
+    sets = [f"engine.{key}={value}" for key, value in setting.items() if value is not None]
+    with pytest.raises(BenchError, match=message):  # before any work, whatever the --set order
+        resolve(DOOR, "policy_decorator", "mlp", overrides=["engine.eval_worker=True", *sets])
 
 
 def test_a_method_whose_evaluations_steer_training_refuses_the_eval_worker():
