@@ -68,7 +68,8 @@ def _run(tmp_path, name, worker: bool):
     kwargs, needs_demos = WORKER_CASES[name]
     kwargs = dict(kwargs)
     overrides = [*kwargs.pop("overrides", []), "sac.learning_starts=100", "sac.batch_size=16",
-                 "engine.eval_every=200", f"engine.eval_worker={worker}"]
+                 "engine.eval_every=200", "engine.checkpoint_every=200",  # a renewal of the eval envs between evaluations
+                 f"engine.eval_worker={worker}"]
     method = name.split("+")[0]
     engine = engine_for(tmp_path, method, overrides, steps=400, demos=record_door()[0] if needs_demos else None,
                         **kwargs)
