@@ -82,6 +82,7 @@ def _run(tmp_path, name, worker: bool):
     return run.load_checkpoint(), evals
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(WORKER_CASES))
 def test_forked_evaluations_give_the_in_process_numbers(name, tmp_path):
     in_process, evals = _run(tmp_path / "here", name, worker=False)
@@ -174,6 +175,7 @@ def _living(group: int) -> list[int]:
     return alive
 
 
+@pytest.mark.slow
 def test_a_killed_run_takes_its_worker_along_and_resumes_to_the_in_process_numbers(tmp_path):
     common = ["train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)),
               "--steps", "1200", "--set", "method.H=1000", *[x for o in TINY for x in ("--set", o)], "--json"]
