@@ -306,7 +306,6 @@ class Engine:
             raise ValueError(f"eval_worker: {method.name}'s evaluations steer its training")
         self._worker: ForkedWorker | None = None  # the evaluations beside training (engine.eval_worker)
         self._awaiting: list[tuple[dict, str, float]] = []  # (row so far, policy, wall time sent) per evaluation
-        self._wall_of_last_row = 0.0
 
     def close(self) -> None:
         if self._worker is not None:
@@ -581,7 +580,7 @@ class Engine:
         c = self.count
         row = {"env_step": grid_step, "env_steps_actual": c.env_steps, "decisions": c.decisions, "updates": c.updates}
         policy = "base" if base_alone else "learned"
-        if not self.cfg.eval_worker or not self.method.learns:
+        if not self.cfg.eval_worker:  # (a method that does not learn never gets here: _evaluate_frozen)
             result, extra = self._evaluation(mode, grid_step)
             self._write_row(row, policy, self._wall(), result, extra)
             return
@@ -623,10 +622,10 @@ class Engine:
             self.method.load_eval_state(eval_state)  # what the checkpoint saves
             self.seconds["eval"] += seconds
             row, policy, sent = self._awaiting.pop(0)
-            self._write_row(row, policy, max(sent, self._wall_of_last_row) + seconds, result, extra)
+            started = max(sent, self.eval_rows[-1]["wall_time"] if self.eval_rows else 0.0)  # after the one before
+            self._write_row(row, policy, started + seconds, result, extra)
 
     def _write_row(self, row: dict, policy: str, wall: float, result: EvalResult, extra: dict) -> None:
-        self._wall_of_last_row = wall
         row = {**row, "wall_time": round(wall, 2), "policy": policy, **result.metrics(), **extra}
         self.eval_rows.append(row)
         self.store.write_evals(self.eval_rows)
