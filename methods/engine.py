@@ -109,8 +109,10 @@ class EngineConfig:
             a spare core: ``methods.forked``), with the same episodes, seeds and numbers; each
             row is written when its result comes in, at the latest at the next checkpoint. It
             needs ``threads=1`` (a forked child runs one torch thread, and one thread is what
-            makes its numbers the in-process ones), a CPU device and in-process simulators; a
-            method whose evaluations steer training (JSRL's curriculum) refuses it.
+            makes its numbers the in-process ones), a CPU device and per-env CPU simulators (in
+            this process or in ``env_workers``: the worker then drives the evaluation envs'
+            workers, which the run leaves to it); a method whose evaluations steer training
+            (JSRL's curriculum) refuses it.
     """
 
     total_steps: int | None = None
@@ -158,9 +160,9 @@ class EngineConfig:
         if self.threads != 1:
             return (f"engine.eval_worker=True needs engine.threads=1 (got {self.threads}): a forked evaluation runs "
                     "one torch thread, which gives the in-process numbers only at one thread")
-        if self.env_workers or self.sim_backend != "cpu" or resolve_device(self.device).type != "cpu":
-            return ("engine.eval_worker=True forks the run: it needs engine.device=cpu, env_workers=0 and "
-                    "sim_backend=cpu (CUDA, worker pipes and a batched scene do not survive a fork)")
+        if self.sim_backend != "cpu" or resolve_device(self.device).type != "cpu":
+            return ("engine.eval_worker=True forks the run: it needs engine.device=cpu and sim_backend=cpu "
+                    "(CUDA and a batched scene do not survive a fork)")
         return None
 
 

@@ -3,7 +3,8 @@
 
 A fork copies the whole process (the method, its frozen base, the evaluation envs), so the
 child needs no recipe to rebuild them, and it keeps its envs from one request to the next, as
-the run would: a reused ManiSkill simulator carries state across ``reset(seed)``. The child runs
+the run would: a reused ManiSkill simulator carries state across ``reset(seed)``. Envs stepped
+in worker processes come along as their pipes, which the parent then leaves to the child. The child runs
 one torch thread (OpenMP cannot start threads in a child forked after the parent used them: it
 hangs), dies with its parent (a killed run leaves nothing behind holding its files), and its
 errors come back as errors.

@@ -9,7 +9,9 @@ simulators step at the same time (``engine.env_workers``, for nodes with more co
 
 Workers are spawned (not forked: simulators and BLAS threads do not survive a fork), build
 their envs from a picklable factory, run torch on one thread, and leave when told to or when
-the parent's end of their pipe closes (a killed run leaves no workers behind).
+the parent's end of their pipe closes (a killed run leaves no workers behind). A run's forked
+evaluation worker (``engine.eval_worker``) inherits the evaluation envs' pipes and is then the
+only one that talks to those workers.
 """
 
 from __future__ import annotations
@@ -58,9 +60,13 @@ def _serve(conn, make: Callable[[], gym.Env], count: int) -> None:
     torch.set_num_threads(1)
     envs: list[gym.Env] = []
     try:
-        envs = [make() for _ in range(count)]
-        conn.send(("ok", None))
-        while True:
+        try:
+            envs = [make() for _ in range(count)]
+        except Exception:  # noqa: BLE001 - building the envs failed: the parent raises it
+            _send(conn, ("error", traceback.format_exc()))
+            return
+        reply = ("ok", None)
+        while _send(conn, reply):
             try:
                 command, argument = conn.recv()
             except (EOFError, OSError):  # the parent is gone
@@ -76,18 +82,26 @@ def _serve(conn, make: Callable[[], gym.Env], count: int) -> None:
                     envs = [make() for _ in range(count)]
                     answer = None
                 elif command == "close":
-                    conn.send(("ok", None))
+                    _send(conn, ("ok", None))
                     return
                 else:
                     raise ValueError(f"unknown worker command {command!r}")
-                conn.send(("ok", answer))
+                reply = ("ok", answer)
             except Exception:  # noqa: BLE001 - the parent raises it with the worker's traceback
-                conn.send(("error", traceback.format_exc()))
-    except Exception:  # noqa: BLE001 - building the envs failed
-        conn.send(("error", traceback.format_exc()))
+                reply = ("error", traceback.format_exc())  # and the worker serves on
     finally:
         for env in envs:
             env.close()
+
+
+def _send(conn, message) -> bool:
+    """Send ``message``; False when nobody reads any more (a parent gone, or an evaluation
+    worker killed while it drove these envs)."""
+    try:
+        conn.send(message)
+        return True
+    except OSError:
+        return False
 
 
 class WorkerEnvs:

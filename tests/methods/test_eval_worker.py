@@ -4,6 +4,7 @@ whose evaluation RNG must come back from the fork), and the refusals."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import subprocess
@@ -15,6 +16,7 @@ import torch
 
 from bench.rundir import RunFiles
 from bench.training import resolve
+from methods import engine as engine_module
 from methods.engine import EngineConfig
 from methods.forked import ForkedWorker
 from tasks.errors import BenchError
@@ -39,6 +41,8 @@ WORKER_CASES = {name: CASES[name] for name in ("policy_decorator", "sac_finetune
                                                 "policy_decorator+ppo")}
 WORKER_CASES["policy_decorator+diffusion"] = ({"arch": "diffusion", **CASES["dipo"][0]}, False)
 WORKER_CASES["policy_decorator+stackcube"] = ({"task": "maniskill/StackCube"}, False)
+# the evaluation envs in their own worker processes, which the forked worker drives
+WORKER_CASES["policy_decorator+env_workers"] = ({"overrides": ["engine.env_workers=2"]}, False)
 
 
 def _timing(key) -> bool:
@@ -64,7 +68,28 @@ def _assert_same(a, b, where="checkpoint"):
         assert a == b, where
 
 
-def _run(tmp_path, name, worker: bool):
+def _seeing(log: Path):
+    """``methods.engine.evaluate`` that also appends a digest of every observation its policy
+    saw to ``log`` (from whichever process evaluates: a forked worker inherits the patch). The
+    observations show a simulator that drifts where success rates do not."""
+    real = engine_module.evaluate
+
+    def evaluate(env, act, on_reset, episodes, seed):
+        digest = hashlib.sha256()
+
+        def act_seeing(obs):
+            digest.update(obs.numpy().tobytes())
+            return act(obs)
+
+        result = real(env, act_seeing, on_reset, episodes, seed)
+        with open(log, "a") as f:
+            f.write(digest.hexdigest() + "\n")
+        return result
+    return evaluate
+
+
+def _run(tmp_path, name, worker: bool, monkeypatch):
+    monkeypatch.setattr(engine_module, "evaluate", _seeing(tmp_path / "observations"))
     kwargs, needs_demos = WORKER_CASES[name]
     kwargs = dict(kwargs)
     overrides = [*kwargs.pop("overrides", []), "sac.learning_starts=100", "sac.batch_size=16",
@@ -79,16 +104,17 @@ def _run(tmp_path, name, worker: bool):
         engine.close()
     run = RunFiles(tmp_path / "run")
     evals = [{k: v for k, v in r.items() if k != "wall_time"} for r in read_csv(tmp_path / "run" / "eval.csv")]
-    return run.load_checkpoint(), evals
+    return run.load_checkpoint(), evals, (tmp_path / "observations").read_text().split()
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(WORKER_CASES))
-def test_forked_evaluations_give_the_in_process_numbers(name, tmp_path):
-    in_process, evals = _run(tmp_path / "here", name, worker=False)
-    forked, forked_evals = _run(tmp_path / "forked", name, worker=True)
+def test_forked_evaluations_give_the_in_process_numbers(name, tmp_path, monkeypatch):
+    in_process, evals, seen = _run(tmp_path / "here", name, False, monkeypatch)
+    forked, forked_evals, forked_seen = _run(tmp_path / "forked", name, True, monkeypatch)
     assert [int(r["env_step"]) for r in forked_evals] == [0, 200, 400]  # every row, in order
     assert forked_evals == evals
+    assert len(seen) == 3 and forked_seen == seen  # every evaluation saw the same observations
     _assert_same(in_process, forked)  # weights, optimisers, RNGs, the evaluation base's state, the logs
 
 
@@ -143,7 +169,6 @@ def test_the_worker_runs_beside_the_parent_in_order_and_its_errors_come_back():
 @pytest.mark.parametrize("setting, message", [
     ({"threads": 2}, "needs engine.threads=1"),
     ({"threads": None}, "needs engine.threads=1"),
-    ({"threads": 1, "env_workers": 2}, "env_workers=0"),
     ({"threads": 1, "sim_backend": "cpu_batched"}, "sim_backend=cpu"),
 ])
 def test_eval_worker_refuses_what_does_not_survive_a_fork(setting, message):
@@ -176,9 +201,11 @@ def _living(group: int) -> list[int]:
 
 
 @pytest.mark.slow
-def test_a_killed_run_takes_its_worker_along_and_resumes_to_the_in_process_numbers(tmp_path):
+@pytest.mark.parametrize("env_workers", [0, 1])
+def test_a_killed_run_takes_its_worker_along_and_resumes_to_the_in_process_numbers(env_workers, tmp_path):
     common = ["train", DOOR, "--method", "policy_decorator", "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)),
-              "--steps", "1200", "--set", "method.H=1000", *[x for o in TINY for x in ("--set", o)], "--json"]
+              "--steps", "1200", "--set", "method.H=1000", *[x for o in TINY for x in ("--set", o)], "--json",
+              "--set", f"engine.env_workers={env_workers}"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     whole = tmp_path / "whole"
     subprocess.run(_bench(*common, "--out", str(whole)), check=True, env=env, capture_output=True)
@@ -188,7 +215,8 @@ def test_a_killed_run_takes_its_worker_along_and_resumes_to_the_in_process_numbe
     deadline = time.time() + 120
     while _logged_step(tmp_path / "cut") <= 600 and time.time() < deadline:  # past a checkpoint and the 600 evaluation
         time.sleep(0.02)
-    assert len(_living(proc.pid)) == 2, "the run and its evaluation worker"
+    # the run and its evaluation worker; with env workers, one per env pool and multiprocessing's resource tracker
+    assert len(_living(proc.pid)) == (2 + 2 * env_workers + 1 if env_workers else 2), _living(proc.pid)
     os.kill(proc.pid, signal.SIGKILL)  # the run alone: its worker must follow
     proc.wait()
     while _living(proc.pid) and time.time() < deadline + 10:
