@@ -100,11 +100,56 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     return _markdown(pretty)
 
 
+# A log window in which a part of the loop took this many times its usual time, and a minute
+# more, was a stopped run (SIGSTOP while a benchmark had the machine), not a busy machine:
+# sharing two cores among six processes costs 3x.
+PAUSE_FACTOR, PAUSE_MIN_SECONDS = 5.0, 60.0
+SECTIONS = ("collect", "update", "eval")
+
+
+def paused_seconds(train_csv: Path) -> dict[str, float]:
+    """Seconds a run spent stopped, per part of the loop (collect, update, eval, other), read
+    from its training log's windows: collecting, updating and the rest are compared per env
+    step with the run's median window, an evaluation with the run's median evaluation; where a
+    part exceeds ``PAUSE_FACTOR`` times that and ``PAUSE_MIN_SECONDS``, all it took beyond the
+    usual counts as paused. The record itself stays as it is."""
+    marks: dict[tuple[float, float], dict[str, float]] = {}  # (env_step, wall) of each log row -> its section clocks
+    try:
+        frame = pd.read_csv(train_csv)
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError):
+        return {}
+    for row in frame[frame.key.isin([f"{k}_seconds" for k in SECTIONS])].itertuples():
+        marks.setdefault((row.env_step, row.wall_time), {})[row.key.removesuffix("_seconds")] = row.value
+    windows, before = [], (0.0, 0.0, dict.fromkeys(SECTIONS, 0.0))
+    for (step, wall), clocks in marks.items():
+        if set(clocks) != set(SECTIONS):
+            continue
+        spent = {k: clocks[k] - before[2][k] for k in SECTIONS}
+        spent["other"] = (wall - before[1]) - sum(spent.values())
+        windows.append((step - before[0], spent))
+        before = (step, wall, clocks)
+    windows = [(steps, spent) for steps, spent in windows if steps > 0]  # an offline phase has no env steps to scale by
+    paused = {}
+    for part in (*SECTIONS, "other"):
+        if part == "eval":  # per evaluation, not per env step
+            costs = [(1.0, spent[part]) for _, spent in windows if spent[part] > 0]
+        else:
+            costs = [(steps, spent[part]) for steps, spent in windows]
+        if not costs:
+            continue
+        usual = float(np.median([t / n for n, t in costs]))
+        excess = sum(t - usual * n for n, t in costs if t > PAUSE_FACTOR * usual * n and t - usual * n > PAUSE_MIN_SECONDS)
+        if excess > 0:
+            paused[part] = excess
+    return paused
+
+
 def timing(root, warn=print) -> pd.DataFrame:
     """Wall-clock cost per (task, method, variant) from the done runs' own records (run.json's
     summary): seconds per 1k env steps, mean and std over seeds, split into collecting (env and
     base), updating and evaluating, and the env-steps/s of the training loop; with the CPU model
-    the runs recorded. Runs that shared a machine with others are timed as they ran."""
+    the runs recorded. Runs that shared a machine with others are timed as they ran; the time a
+    run spent stopped (``paused_seconds``) is left out, and the table says how much."""
     from bench.results import _scan
 
     rows = []
@@ -116,12 +161,14 @@ def timing(root, warn=print) -> pd.DataFrame:
         steps, wall = summary.get("env_steps"), summary.get("wall_time")
         if not steps or wall is None:
             continue
-        seconds = summary.get("seconds", {})
+        paused = paused_seconds(Path(run["run_dir"]) / rundir.TRAIN)
+        seconds = {k: summary.get("seconds", {}).get(k, 0.0) - paused.get(k, 0.0) for k in SECTIONS}
+        loop = seconds["collect"] + seconds["update"]
         rows.append({"task": run["task"], "method": run["method"], "variant": run["variant"],
-                     "s_per_1k": 1000 * wall / steps,
-                     **{f"{k}_per_1k": 1000 * seconds.get(k, 0.0) / steps for k in ("collect", "update", "eval")},
-                     "loop_sps": summary.get("env_steps_per_s"),
-                     "cpu": (info.get("provenance") or {}).get("cpu", "?")})
+                     "s_per_1k": 1000 * (wall - sum(paused.values())) / steps,
+                     **{f"{k}_per_1k": 1000 * seconds[k] / steps for k in SECTIONS},
+                     "loop_sps": steps / loop if paused and loop > 0 else summary.get("env_steps_per_s"),
+                     "paused_seconds": sum(paused.values()), "cpu": (info.get("provenance") or {}).get("cpu", "?")})
     if not rows:
         raise BenchError(f"no done runs with a recorded wall time under {root}")
     frame = pd.DataFrame(rows)
@@ -130,6 +177,8 @@ def timing(root, warn=print) -> pd.DataFrame:
     out = grouped[cols].mean()
     out.insert(0, "seeds", grouped.size())
     out.insert(2, "s_per_1k_std", grouped["s_per_1k"].std(ddof=0))
+    out["paused_runs"] = grouped["paused_seconds"].agg(lambda p: int((p > 0).sum()))
+    out["paused_seconds"] = grouped["paused_seconds"].sum()
     out["cpu"] = grouped["cpu"].agg(lambda c: ", ".join(sorted(set(c))))
     out = out.reset_index()
     order = sorted(range(len(out)), key=lambda i: (out.task[i], out.method[i], variant_order(out.variant[i])))
@@ -146,6 +195,8 @@ def render_timing(frame: pd.DataFrame, fmt: str) -> str:
         "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
         "collect": frame.collect_per_1k.map("{:.1f}".format), "update": frame.update_per_1k.map("{:.1f}".format),
         "eval": frame.eval_per_1k.map("{:.1f}".format), "loop env-steps/s": frame.loop_sps.map("{:.0f}".format),
+        "stopped, left out": [f"{s:,.0f} s in {r}/{n}" if r else "" for s, r, n in
+                              zip(frame.paused_seconds, frame.paused_runs, frame.seeds)],
         "cpu": frame.cpu,
     })
     ref = frame[frame.method == "policy_decorator"]

@@ -468,6 +468,40 @@ def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_
     assert "6.0 ± 1.0" in text and "sac_finetune: 2.50x" in text
 
 
+def _timed_log(run, stopped: float):
+    """A run's train.csv of 10 windows of 200 env steps (collect 0.5 s, update 1 s, an evaluation
+    of 2 s in windows 0 and 5, 0.1 s of the rest; window 2 three times slower in updating, as a
+    busy machine makes it), with ``stopped`` seconds more in window 7's updates; and its summary."""
+    clocks, wall, rows = dict.fromkeys(("collect", "update", "eval"), 0.0), 0.0, ["env_step,wall_time,key,value"]
+    for w in range(10):
+        spent = {"collect": 0.5, "update": 3.0 if w == 2 else 1.0, "eval": 2.0 if w in (0, 5) else 0.0}
+        spent["update"] += stopped if w == 7 else 0.0
+        for k in clocks:
+            clocks[k] += spent[k]
+        wall += sum(spent.values()) + 0.1
+        rows += [f"{200 * (w + 1)},{wall},sps,1.0"] + [f"{200 * (w + 1)},{wall},{k}_seconds,{v}" for k, v in clocks.items()]
+    (run / "train.csv").write_text("\n".join(rows) + "\n")
+    info = json.loads((run / "run.json").read_text())
+    info.update(summary={"env_steps": 2000, "wall_time": wall, "env_steps_per_s": 2000 / (clocks["collect"] + clocks["update"]),
+                         "seconds": clocks}, provenance={"cpu": "Test CPU"})
+    (run / "run.json").write_text(json.dumps(info))
+
+
+def test_the_time_a_run_spent_stopped_is_left_out_of_the_timing_table(tmp_path):
+    from bench.tables import paused_seconds, render_timing, timing
+
+    for seed, stopped in ((0, 300.0), (1, 0.0)):
+        run = tmp_path / "adroit/Pen/policy_decorator/mlp" / f"seed={seed}"
+        write_run(run, "adroit/Pen", "policy_decorator", seed, np.array([0.5, 0.6, 0.7]), np.array([0, 100, 200]))
+        _timed_log(run, stopped)
+    assert paused_seconds(tmp_path / "adroit/Pen/policy_decorator/mlp/seed=0/train.csv") == pytest.approx({"update": 300.0})
+    assert paused_seconds(tmp_path / "adroit/Pen/policy_decorator/mlp/seed=1/train.csv") == {}  # 3x slower is a busy machine
+    row = timing(tmp_path).iloc[0]
+    assert row.s_per_1k == pytest.approx((5 + 12 + 4 + 1) / 2) and row.s_per_1k_std == pytest.approx(0.0)
+    assert row.update_per_1k == pytest.approx(6.0) and row.loop_sps == pytest.approx(2000 / 17)
+    assert row.paused_runs == 1 and "300 s in 1/2" in render_timing(timing(tmp_path), "markdown")
+
+
 def test_a_root_of_several_sweeps_is_tabled_and_plotted_one_sweep_at_a_time(tmp_path):
     from bench import rundir
 
