@@ -1,0 +1,101 @@
+"""Refresh a study README's tables from its done runs, for studies that grow across sessions.
+
+    python scripts/refresh_study_tables.py results/pen_comparison [--runs-table]
+
+Each markdown table in DIR/README.md is replaced by the output of the `bench table DIR --done`
+variant (plain, --intervals, --curves, --timing) whose columns include all of the README
+table's columns, projected onto them (a README may leave out columns such as task or variant);
+tables that match none stay as they are. ``--runs-table`` also rewrites the table whose header
+starts with ``| group | runs |``: per method and variant, the commit each run.json records and
+which base weights it ran (B2: a checkpoint in DIR/bases/, by its recorded sha256; B1: the
+earlier weights, from before run.json recorded the digest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+VARIANTS = ([], ["--intervals"], ["--curves"], ["--timing"])
+
+
+def columns(header: str) -> list[str]:
+    return [c.strip() for c in header.strip().strip("|").split("|")]
+
+
+def tables(lines: list[str]) -> list[tuple[int, int]]:
+    """(first, end) line ranges of the markdown tables in ``lines``."""
+    found, i = [], 0
+    while i < len(lines):
+        if lines[i].startswith("|") and i + 1 < len(lines) and lines[i + 1].startswith("|---"):
+            end = i + 2
+            while end < len(lines) and lines[end].startswith("|"):
+                end += 1
+            found.append((i, end))
+            i = end
+        else:
+            i += 1
+    return found
+
+
+def bench_tables(study: Path) -> list[list[str]]:
+    """The study's tables as `bench table` prints them, each as its lines."""
+    out = []
+    for extra in VARIANTS:
+        text = subprocess.run([sys.executable, "-m", "bench.cli", "table", str(study), "--done", *extra],
+                              check=True, capture_output=True, text=True).stdout.splitlines()
+        out += [text[a:b] for a, b in tables(text)]
+    return out
+
+
+def project(table: list[str], keep: list[str]) -> list[str]:
+    index = [columns(table[0]).index(c) for c in keep]
+    rows = [columns(line) for line in [table[0], *table[2:]]]
+    body = ["| " + " | ".join(row[i] for i in index) + " |" for row in rows]
+    return [body[0], "|" + "---|" * len(keep), *body[1:]]
+
+
+def runs_table(study: Path) -> list[str]:
+    pinned = {hashlib.sha256(p.read_bytes()).hexdigest() for p in (study / "bases").glob("*.pt")}
+    groups: dict[tuple[str, str], dict[tuple[str, str], list[int]]] = defaultdict(lambda: defaultdict(list))
+    for done in sorted(study.glob("*/*/*/*/seed=*/DONE")):
+        info = json.loads((done.parent / "run.json").read_text())
+        weights = "B2" if (info.get("base_policy") or {}).get("sha256") in pinned else "B1"
+        commit = (info.get("provenance") or {}).get("git_commit", "?")[:7]
+        groups[(info["method"], done.parent.parent.name)][(commit, weights)].append(info["seed"])
+    lines = ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|"]
+    for (method, variant), by in sorted(groups.items()):
+        parts = [f"{c}, {w} (seeds {', '.join(map(str, sorted(s)))})"
+                 for (c, w), s in sorted(by.items(), key=lambda kv: min(kv[1]))]
+        lines.append(f"| {method} ({variant}) | {sum(map(len, by.values()))} | {'; '.join(parts)} |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("study", type=Path)
+    parser.add_argument("--runs-table", action="store_true")
+    args = parser.parse_args()
+    readme = args.study / "README.md"
+    lines = readme.read_text().splitlines()
+    fresh = bench_tables(args.study)
+    for first, end in reversed(tables(lines)):
+        keep = columns(lines[first])
+        if args.runs_table and keep[:2] == ["group", "runs"]:
+            lines[first:end] = runs_table(args.study)
+            continue
+        match = [t for t in fresh if set(keep) <= set(columns(t[0]))]
+        if match:
+            lines[first:end] = project(match[0], keep)
+    tmp = readme.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(readme)
+
+
+if __name__ == "__main__":
+    main()
