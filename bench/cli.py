@@ -438,10 +438,12 @@ def cmd_table(args) -> int:
 
     if not 0 < args.threshold <= 1:
         raise BenchError(f"--threshold is a success rate in (0, 1], got {args.threshold}")
-    if args.timing:
-        print(render_timing(timing(args.results), args.format), end="")
-        return 0
-    found = sweeps(args.results)
+    views = [v for v in ("curves", "intervals", "timing") if getattr(args, v)]
+    if len(views) > 1 and args.format != "markdown":
+        raise BenchError(f"--format {args.format} holds one table: give one of --{', --'.join(views)} "
+                         "(--format markdown prints each in turn)")
+    per_sweep = [v for v in views if v != "timing"] or ([] if views else ["summary"])
+    found = sweeps(args.results) if per_sweep else []
     if len(found) > 1 and args.format != "markdown":
         raise BenchError(f"{args.results} holds {len(found)} sweeps ({', '.join(str(f) for f in found)}): "
                          f"name one for --format {args.format}, or use --format markdown (a section each)")
@@ -449,14 +451,22 @@ def cmd_table(args) -> int:
         if len(found) > 1 and args.format == "markdown":
             print(f"\n## {sweep}\n")
         table = load_results(sweep, include_unfinished=not args.done)
-        if args.curves:
-            print(render_curves(curves(table, metric=args.metric), args.format), end="")
-        elif args.intervals:
-            print(render_intervals(intervals(table, metric=args.metric, reference=args.reference,
-                                             threshold=args.threshold, cache_dir=sweep / ".cache"), args.format), end="")
-        else:
-            print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last), args.format,
-                         args.threshold), end="")
+        for n, view in enumerate(per_sweep):
+            if n:
+                print()
+            if view == "curves":
+                print(render_curves(curves(table, metric=args.metric), args.format), end="")
+            elif view == "intervals":
+                print(render_intervals(intervals(table, metric=args.metric, reference=args.reference,
+                                                 threshold=args.threshold, cache_dir=sweep / ".cache"),
+                                       args.format), end="")
+            else:
+                print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last),
+                             args.format, args.threshold), end="")
+    if args.timing:  # the whole root's done runs, once
+        if found:
+            print()
+        print(render_timing(timing(args.results), args.format), end="")
     return 0
 
 
@@ -639,10 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="markdown", choices=["markdown", "latex", "csv", "json"])
     p.add_argument("--metric", default="success_once", choices=["success_once", "success_at_end"])
     p.add_argument("--threshold", type=float, default=0.8, help="success for 'steps to reach' (default 0.8)")
-    p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead")
+    p.add_argument("--curves", action="store_true", help="the mean over seeds at every evaluation step instead of the summary (--curves, "
+                        "--intervals and --timing combine: each table in turn)")
     p.add_argument("--done", action="store_true", help="finished runs only (runs still going are left out)")
     p.add_argument("--timing", action="store_true",
-                   help="wall-clock seconds per 1k env steps per method, from the done runs' records, instead")
+                   help="wall-clock seconds per 1k env steps per method, from the done runs' records (time a run "
+                        "spent stopped left out)")
     p.add_argument("--last", type=int, default=1,
                    help="a run's final value is the mean of its last K evaluations (default 1: the final one)")
     p.add_argument("--intervals", action="store_true",

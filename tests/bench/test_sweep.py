@@ -502,6 +502,22 @@ def test_the_time_a_run_spent_stopped_is_left_out_of_the_timing_table(tmp_path):
     assert row.paused_runs == 1 and "300 s in 1/2" in render_timing(timing(tmp_path), "markdown")
 
 
+def test_table_views_combine_in_markdown_and_one_is_asked_for_elsewhere(tmp_path):
+    for method in ("policy_decorator", "residual_rl"):
+        for seed in range(2):
+            run = tmp_path / "adroit/Pen" / method / "mlp" / f"seed={seed}"
+            write_run(run, "adroit/Pen", method, seed, np.array([0.5, 0.6, 0.7 + 0.1 * seed]), np.array([0, 100, 200]))
+            _timed_log(run, 0.0)
+    table = [sys.executable, "-m", "bench.cli", "table", str(tmp_path), "--done"]
+    both = subprocess.run([*table, "--intervals", "--timing"], capture_output=True, text=True)
+    assert both.returncode == 0, both.stderr
+    ranking, timing = both.stdout.find("| rank | algorithm |"), both.stdout.find("| s / 1k env steps |")
+    assert 0 <= ranking < timing  # each table, in turn
+    one = subprocess.run([*table, "--intervals", "--timing", "--format", "json"], capture_output=True, text=True)
+    assert one.returncode == 2 and "holds one table: give one of --intervals, --timing" in one.stderr
+    assert "Traceback" not in one.stderr
+
+
 def test_a_root_of_several_sweeps_is_tabled_and_plotted_one_sweep_at_a_time(tmp_path):
     from bench import rundir
 
