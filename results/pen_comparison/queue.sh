@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The study's background queue, as the sessions run it: `bash queue.sh plain` (Policy Decorator,
-# Residual RL, JSRL on the plain base) and `bash queue.sh ft` (the fine-tuning methods on the
+# Residual RL, JSRL on the plain base, then Cal-QL on the modified one) and `bash queue.sh ft` (the fine-tuning methods on the
 # modified base, FISH on the plain one) side by side, one core each. Each `bench run` adds one
 # seed per method and skips finished runs, so a stopped queue restarts where it was.
 # CODE: a clean checkout of the commit to run (`git worktree add --detach DIR main`); `python -m`
@@ -31,7 +31,8 @@ modified() {
 }
 case "${1:-}" in
   plain) for n in $(seq 6 10); do plain policy_decorator "$n"; done
-         for n in $(seq 5 10); do plain residual_rl,jsrl "$n"; done ;;
+         for n in $(seq 5 10); do plain residual_rl,jsrl "$n"; done
+         for n in $(seq 2 10); do modified calql "$n"; done ;;  # Cal-QL last: ~3.7 h a seed here
   ft) for n in $(seq 2 10); do modified sac_finetune,rlpd,rot "$n"; plain fish "$n"; done ;;
   *) echo "usage: queue.sh plain|ft" >&2; exit 2 ;;
 esac
