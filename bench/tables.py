@@ -115,11 +115,13 @@ def paused_seconds(train_csv: Path) -> dict[str, float]:
     usual counts as paused. The record itself stays as it is."""
     marks: dict[tuple[float, float], dict[str, float]] = {}  # (env_step, wall) of each log row -> its section clocks
     try:
-        frame = pd.read_csv(train_csv)
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError):
-        return {}
-    for row in frame[frame.key.isin([f"{k}_seconds" for k in SECTIONS])].itertuples():
-        marks.setdefault((row.env_step, row.wall_time), {})[row.key.removesuffix("_seconds")] = row.value
+        rows = rundir.read_csv_rows(train_csv, rundir.TRAIN_COLUMNS, finite=rundir.TRAIN_COLUMNS[:2])
+    except (OSError, rundir.Damaged):
+        return {}  # no log to read pauses from: the run is timed as recorded
+    for row in rows:
+        if row["key"] in {f"{k}_seconds" for k in SECTIONS}:
+            mark = marks.setdefault((float(row["env_step"]), float(row["wall_time"])), {})
+            mark[row["key"].removesuffix("_seconds")] = float(row["value"])
     windows, before = [], (0.0, 0.0, dict.fromkeys(SECTIONS, 0.0))
     for (step, wall), clocks in marks.items():
         if set(clocks) != set(SECTIONS):

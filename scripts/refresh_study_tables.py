@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
+
+from bench import rundir
+from bench.results import _scan
 
 VARIANTS = ([], ["--intervals"], ["--curves"], ["--timing"])
 
@@ -63,11 +65,13 @@ def project(table: list[str], keep: list[str]) -> list[str]:
 def runs_table(study: Path) -> list[str]:
     pinned = {hashlib.sha256(p.read_bytes()).hexdigest() for p in (study / "bases").glob("*.pt")}
     groups: dict[tuple[str, str], dict[tuple[str, str], list[int]]] = defaultdict(lambda: defaultdict(list))
-    for done in sorted(study.glob("*/*/*/*/seed=*/DONE")):
-        info = json.loads((done.parent / "run.json").read_text())
+    for run, _ in _scan(study):  # the runs `bench table --done` counts
+        if run["status"] != "done":
+            continue
+        info = rundir.read_json(Path(run["run_dir"]) / rundir.INFO)
         weights = "B2" if (info.get("base_policy") or {}).get("sha256") in pinned else "B1"
         commit = (info.get("provenance") or {}).get("git_commit", "?")[:7]
-        groups[(info["method"], done.parent.parent.name)][(commit, weights)].append(info["seed"])
+        groups[(run["method"], run["variant"])][(commit, weights)].append(run["seed"])
     lines = ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|"]
     for (method, variant), by in sorted(groups.items()):
         parts = [f"{c}, {w} (seeds {', '.join(map(str, sorted(s)))})"
