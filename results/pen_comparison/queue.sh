@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The study's background queue, as the sessions run it: `bash queue.sh plain` (Policy Decorator,
-# Residual RL, JSRL on the plain base, then Cal-QL on the modified one) and `bash queue.sh ft` (the fine-tuning methods on the
-# modified base, FISH on the plain one) side by side, one core each. Each `bench run` adds one
-# seed per method and skips finished runs, so a stopped queue restarts where it was.
+# The study's background queues, as the sessions run them, one core each: `bash queue.sh calql`
+# (Cal-QL on the modified base: about 2.4 h a seed here, most of it its 20k offline updates, so
+# start it first in a session for a seed to finish in it), beside `bash queue.sh ft` (the
+# fine-tuning methods on the modified base, FISH on the plain one) or `bash queue.sh plain`
+# (Policy Decorator, Residual RL, JSRL on the plain base). Each `bench run` adds one seed per
+# method and skips finished runs, so a stopped queue restarts where it was.
 # CODE: a clean checkout of the commit to run (`git worktree add --detach DIR main`); `python -m`
 # runs the code of the directory it starts in, whatever PYTHONPATH says.
 set -uo pipefail
@@ -31,8 +33,8 @@ modified() {
 }
 case "${1:-}" in
   plain) for n in $(seq 6 10); do plain policy_decorator "$n"; done
-         for n in $(seq 5 10); do plain residual_rl,jsrl "$n"; done
-         for n in $(seq 2 10); do modified calql "$n"; done ;;  # Cal-QL last: ~3.7 h a seed here
+         for n in $(seq 5 10); do plain residual_rl,jsrl "$n"; done ;;
+  calql) for n in $(seq 2 10); do modified calql "$n"; done ;;
   ft) for n in $(seq 2 10); do modified sac_finetune,rlpd,rot "$n"; plain fish "$n"; done ;;
-  *) echo "usage: queue.sh plain|ft" >&2; exit 2 ;;
+  *) echo "usage: queue.sh calql|ft|plain" >&2; exit 2 ;;
 esac
