@@ -273,50 +273,77 @@ def _intervals_figure(final: dict, names: list[str], colors: dict, title: str, r
     return fig
 
 
-def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000,
-                      reference_method: str = REFERENCE) -> list[Path]:
+def _legend_beside(ax, names: list[str], colors: dict) -> None:
+    """One line per algorithm, outside the axes on the right (inside, it hid the curves)."""
+    ax.legend([Line2D([], [], color=colors[n], lw=2) for n in names], names, loc="upper left",
+              bbox_to_anchor=(1.02, 1.0), fontsize=9, frameon=False)
+
+
+def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
+                     reference_method: str = REFERENCE) -> list[tuple[str, object]]:
+    """The rliable figures as (name, figure); every algorithm carries its label and colour from
+    the curve figure, in its order (``reference_method`` first), so the figures read alike."""
     from rliable import plot_utils
 
     final, tasks, _ = aggregate.score_arrays(curves, final_only=True)
     full, _, steps = aggregate.score_arrays(curves, final_only=False)
-    names = sorted(final, key=lambda n: (n.split("/")[0] != reference_method, n))
     algos = _algorithms(curves)
     palette = _colors([label for _, _, label in algos])
-    per_method = pd.Series([m for m, _, _ in algos]).value_counts()  # score_arrays' names -> the curves' colours
+    per_method = pd.Series([m for m, _, _ in algos]).value_counts()  # score_arrays' names -> the curves' labels
     label_of = {(m if per_method[m] == 1 else f"{m}/{v}"): label for m, v, label in algos}
-    colors = {n: palette.get(label_of.get(n), "0.5") for n in names}
-    paths = _save(_intervals_figure(final, names, colors, _tasks(len(tasks)), reps, cache_dir), out, "aggregate")
+    rank = {label: i for i, (_, _, label) in enumerate(algos)}
+    order = sorted(final, key=lambda n: (n.split("/")[0] != reference_method, rank[label_of[n]]))
+    reference = next((label_of[n] for n in order if n.split("/")[0] == reference_method), None)
+    final = {label_of[n]: final[n] for n in order}
+    full = {label_of[n]: full[n] for n in order}
+    names = list(final)
+    colors = {n: palette[n] for n in names}
+    figures = [("aggregate", _intervals_figure(final, names, colors, _tasks(len(tasks)), reps, cache_dir))]
     suites = sorted({t.split("/")[0] for t in tasks})
     for suite in suites if len(suites) > 1 else []:  # per benchmark suite too, as the paper reports
         columns = [i for i, t in enumerate(tasks) if t.startswith(suite + "/")]
         per_suite = {n: scores[:, columns] for n, scores in final.items()}
-        paths += _save(_intervals_figure(per_suite, names, colors, f"{suite}, {_tasks(len(columns))}", reps, cache_dir),
-                       out, f"aggregate_{suite}")
+        figures.append((f"aggregate_{suite}", _intervals_figure(per_suite, names, colors,
+                                                                f"{suite}, {_tasks(len(columns))}", reps, cache_dir)))
 
     curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)
     fig, ax = plt.subplots(figsize=(5, 3.5))
     plot_utils.plot_sample_efficiency_curve(np.asarray(steps, dtype=float), curve["point"], curve["ci"],
                                             algorithms=names, colors=colors, xlabel="env steps",
-                                            ylabel="IQM success rate", ax=ax)
-    ax.legend(fontsize=8, frameon=False)
-    paths += _save(fig, out, "iqm_curve")
+                                            ylabel="IQM success rate", ax=ax, labelsize="large",
+                                            ticklabelsize="medium")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _short_number(x)))  # 100000 ran into 75000
+    _legend_beside(ax, names, colors)
+    figures.append(("iqm_curve", fig))
 
     prof = aggregate.performance_profile(final, reps=reps, cache_dir=cache_dir)
     fig, ax = plt.subplots(figsize=(5, 3.5))
     plot_utils.plot_performance_profiles(prof["profiles"], prof["taus"], performance_profile_cis=prof["ci"],
-                                         colors=colors, xlabel=r"final success rate $\tau$", ax=ax)
-    ax.legend([Line2D([], [], color=colors[n], lw=2) for n in names], names, fontsize=8, frameon=False)
-    paths += _save(fig, out, "profile")
+                                         colors=colors, xlabel=r"final success rate $\tau$", ax=ax,
+                                         labelsize="large", ticklabelsize="medium")
+    _legend_beside(ax, names, colors)
+    figures.append(("profile", fig))
 
-    reference = next((n for n in names if n.split("/")[0] == reference_method), None)
     if reference is not None and len(names) > 1:
         poi = aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir)
+        pairs = list(poi["point"])
         ax = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
-                                                        figsize=(4.5, 0.6 + 0.5 * len(poi["point"])))
+                                                        colors=[colors[pair.split(",")[1]] for pair in pairs],
+                                                        figsize=(4.5, 0.6 + 0.5 * len(pairs)))
         ax.set_xlim(0.0, 1.0)  # the whole probability range, with 0.5 (no improvement) in the middle
         ax.axvline(0.5, ls="--", color="0.5", lw=1)
-        paths += _save(ax.figure, out, "improvement")
-    return paths
+        for row, pair in enumerate(pairs):  # the numbers too: an interval at 1.00 [1.00, 1.00] draws no bar
+            low, high = np.ravel(poi["ci"][pair])
+            ax.text(0.02, row, f"{poi['point'][pair]:.2f} [{low:.2f}, {high:.2f}]",
+                    va="center", fontsize=10, color="0.25")
+        figures.append(("improvement", ax.figure))
+    return figures
+
+
+def aggregate_figures(curves: pd.DataFrame, out: Path, cache_dir: Path, reps: int = 2_000,
+                      reference_method: str = REFERENCE) -> list[Path]:
+    return [path for name, fig in build_aggregates(curves, cache_dir, reps, reference_method)
+            for path in _save(fig, out, name)]
 
 
 def make_figures(table: pd.DataFrame, out: Path, cache_dir: Path, metric: str = "success_once",

@@ -592,6 +592,38 @@ def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_
     assert len(set(colours.values())) == 12
 
 
+def test_the_rliable_figures_use_the_curve_figures_labels_colours_and_a_legend_beside_the_axes(tmp_path):
+    from matplotlib.colors import to_rgba
+
+    from bench.plots import build_aggregates, build_curves
+
+    steps = np.array([0, 50_000, 100_000])
+    for method, variant, end in [("policy_decorator", "mlp", 0.9), ("base", "mlp", 0.6), ("rlpd", "mlp-modified", 0.7)]:
+        for seed in range(3):
+            write_run(tmp_path / "adroit/Pen" / method / variant / f"seed={seed}", "adroit/Pen", method, seed,
+                      np.array([0.6, 0.5, end - 0.05 * seed]), steps)
+    curves = align(load_results(tmp_path), warn=lambda *a, **k: None)
+    ax = build_curves(curves).axes[0]
+    colour_of = {line.get_label(): to_rgba(line.get_color()) for line in ax.get_lines()}
+    figures = dict(build_aggregates(curves, tmp_path / "cache", reps=200))
+    for name in ("iqm_curve", "profile"):
+        fig = figures[name]
+        ax = fig.axes[0]
+        legend = ax.get_legend()
+        labels = [text.get_text() for text in legend.get_texts()]
+        assert labels == ["policy_decorator", "base", "rlpd (mlp-modified)"]  # the curve figure's names
+        assert {label: to_rgba(line.get_color()) for label, line in zip(labels, legend.get_lines())} == colour_of
+        fig.canvas.draw()  # the legend sits right of the axes, hiding no curve
+        assert legend.get_window_extent().x0 >= ax.get_window_extent().x1
+    ticks = [t.get_text() for t in figures["iqm_curve"].axes[0].get_xticklabels() if t.get_text()]
+    assert "100k" in ticks and "100000" not in ticks  # short numbers: six-digit steps ran into each other
+    improvement = figures["improvement"].axes[0]
+    rows = [t.get_text() for t in improvement.texts]
+    assert rows == ["1.00 [1.00, 1.00]", "1.00 [1.00, 1.00]"]  # policy_decorator's three seeds beat both
+    bars = [to_rgba(patch.get_facecolor(), 1.0) for patch in improvement.patches]
+    assert bars == [colour_of["base"], colour_of["rlpd (mlp-modified)"]]  # each row in its baseline's colour
+
+
 def test_the_dashed_base_line_is_drawn_only_where_every_curve_starts_from_one_base(tmp_path):
     from bench.plots import build_curves
 
