@@ -90,7 +90,8 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     colors = colors or _colors([a[2] for a in algos])
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    legend_width = 2.8 if cols == 1 else 0.0  # one panel keeps its legend at its side
+    # one panel keeps its legend at its side, the figure widened by the longest label's width
+    legend_width = 0.6 + 0.075 * max(20, *(len(a[2]) for a in algos)) if cols == 1 else 0.0
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + legend_width, 3.3 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         task_rows = curves.xs(task, level="task")
@@ -332,10 +333,11 @@ def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
                                                         figsize=(4.5, 0.6 + 0.5 * len(pairs)))
         ax.set_xlim(0.0, 1.0)  # the whole probability range, with 0.5 (no improvement) in the middle
         ax.axvline(0.5, ls="--", color="0.5", lw=1)
-        for row, pair in enumerate(pairs):  # the numbers too: an interval at 1.00 [1.00, 1.00] draws no bar
-            low, high = np.ravel(poi["ci"][pair])
-            ax.text(0.02, row, f"{poi['point'][pair]:.2f} [{low:.2f}, {high:.2f}]",
-                    va="center", fontsize=10, color="0.25")
+        # the numbers beside each baseline's name: an interval at 1.00 [1.00, 1.00] draws no bar
+        numbers = [f"{poi['point'][p]:.2f} [{np.ravel(poi['ci'][p])[0]:.2f}, {np.ravel(poi['ci'][p])[1]:.2f}]"
+                   for p in pairs]
+        twin = next(other for other in ax.figure.axes if other is not ax)
+        twin.set_yticklabels([f"{label.get_text()}  {n}" for label, n in zip(twin.get_yticklabels(), numbers)])
         figures.append(("improvement", ax.figure))
     return figures
 

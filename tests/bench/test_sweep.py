@@ -588,6 +588,14 @@ def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_
     # the fine-tuning baseline ran on another base: its label says so; the base's own curve is the reference
     assert labels == ["policy_decorator", "base", "fish", "rlpd (mlp-modified)"]
     assert fig.axes[0].get_legend() is not None  # one panel: the legend sits beside it
+    long = tmp_path / "long"  # ablation variants have long names: the panel keeps its width
+    for variant in ("bet-critic_layer_norm-alpha=0.02", "rnn-critic_layer_norm-alpha=0.01-critic_input=concat"):
+        write_run(long / "adroit/Door/policy_decorator" / variant / "seed=0", "adroit/Door", "policy_decorator", 0,
+                  np.array([0.6, 0.5, 0.7]), steps)
+    fig = build_curves(align(load_results(long), warn=lambda *a, **k: None))
+    fig.canvas.draw()
+    assert fig.axes[0].get_position().width * fig.get_figwidth() > 3.0  # inches
+    assert fig.axes[0].get_legend().get_window_extent().x1 <= fig.bbox.x1  # and the legend fits the figure
     colours = _colors([f"m{i}" for i in range(12)])  # more methods than tab10 has colours
     assert len(set(colours.values())) == 12
 
@@ -617,9 +625,9 @@ def test_the_rliable_figures_use_the_curve_figures_labels_colours_and_a_legend_b
         assert legend.get_window_extent().x0 >= ax.get_window_extent().x1
     ticks = [t.get_text() for t in figures["iqm_curve"].axes[0].get_xticklabels() if t.get_text()]
     assert "100k" in ticks and "100000" not in ticks  # short numbers: six-digit steps ran into each other
-    improvement = figures["improvement"].axes[0]
-    rows = [t.get_text() for t in improvement.texts]
-    assert rows == ["1.00 [1.00, 1.00]", "1.00 [1.00, 1.00]"]  # policy_decorator's three seeds beat both
+    improvement, names = figures["improvement"].axes
+    rows = [t.get_text() for t in names.get_yticklabels()]
+    assert rows == ["base  1.00 [1.00, 1.00]", "rlpd (mlp-modified)  1.00 [1.00, 1.00]"]  # three seeds beat both
     bars = [to_rgba(patch.get_facecolor(), 1.0) for patch in improvement.patches]
     assert bars == [colour_of["base"], colour_of["rlpd (mlp-modified)"]]  # each row in its baseline's colour
 
