@@ -478,7 +478,7 @@ def cmd_smoothness(args) -> int:
 
     if args.episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {args.episodes}")
-    episodes = smoothness(Path(args.results), args.episodes, base=not args.no_base,
+    episodes = smoothness(Path(args.results), args.episodes, base=not args.no_base, rerun=args.rerun,
                           progress=lambda m: print(m, file=sys.stderr, flush=True))
     frame = summarise(episodes)
     if args.json:
@@ -666,9 +666,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("smoothness", help="action smoothness (first difference, jerk) of stored policies")
     p.add_argument("results", help="a results directory; every done run with its checkpoint and base here is rolled out "
-                   "(the others are named on stderr)")
+                   "and keeps its rollouts in smoothness.json, which serves where the checkpoint is not here "
+                   "(runs with neither are named on stderr)")
     p.add_argument("--episodes", type=int, default=50, help="fixed-seed episodes per policy (default 50)")
     p.add_argument("--no-base", action="store_true", help="leave out the base alone")
+    p.add_argument("--rerun", action="store_true", help="roll out again where the checkpoint is here, replacing the "
+                   "runs' smoothness.json")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_smoothness)
 

@@ -5,8 +5,10 @@ approach exhibits significantly smoother behavior" than RL policies).
 and, once per base checkpoint, the base alone, on the evaluation's fixed seeds, and reports per
 episode the mean squared first difference of the actions, ||a_{t+1} - a_t||^2, and the action
 jerk, the mean squared second difference ||a_{t+2} - 2 a_{t+1} + a_t||^2 (both averaged over
-time steps and action dims), with success. Checkpoints are not in git: a study's README says how
-to regenerate them.
+time steps and action dims), with success. Checkpoints are not in git (a study's README says how
+to regenerate them), so each run keeps what was rolled out in ``smoothness.json`` beside its
+results, with the step and episode count it holds: a study pooled across machines reports every
+run rolled out on any of them, and ``--rerun`` rolls out again where the checkpoint is here.
 """
 
 from __future__ import annotations
@@ -124,38 +126,94 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
     return engine, stored.get("base_checkpoint"), info
 
 
-def smoothness(root: Path, episodes: int = 50, base: bool = True, progress=print) -> pd.DataFrame:
+RECORD = "smoothness.json"  # per run: its rollouts (and its base's, where it was the one to roll it out)
+
+
+def _final_step(run_dir: Path) -> int:
+    return int(float(rundir.read_evals(run_dir)[-1]["env_step"]))
+
+
+def read_record(run_dir: Path, episodes: int) -> dict | None:
+    """The run's recorded rollouts if they are of its final policy and ``episodes`` episodes."""
+    try:
+        record = rundir.read_json(run_dir / RECORD)
+    except (FileNotFoundError, rundir.Damaged):
+        return None
+    if (record.get("episodes") != episodes or record.get("env_step") != _final_step(run_dir)
+            or not isinstance(record.get("policy"), list)):
+        return None  # another episode count, or a run extended since
+    return record
+
+
+def _base_label(info: dict, checkpoint: str | None) -> str:
+    """``base (<cache key>, <sha256 prefix>)``: one base checkpoint path may hold other weights elsewhere."""
+    digest = (info.get("base_policy") or {}).get("sha256")
+    key = Path(checkpoint).parent.parent.name if checkpoint else "?"
+    return f"base ({key}, {digest[:8]})" if digest else f"base ({key})"
+
+
+def _roll_out(run_dir: Path, episodes: int, record: dict | None, want_base, progress) -> dict:
+    """Roll out what ``record`` lacks (the run's policy; its base, if ``want_base(label)``) and
+    write the run's record; raises BenchError where the checkpoint or base is not here."""
+    engine, checkpoint, info = engine_from_run(run_dir, episodes)
+    try:
+        if record is None:
+            progress(f"smoothness: {info['task']} {info['method']}/{run_dir.parent.name} seed={info['seed']}")
+            record = {"episodes": episodes, "env_step": _final_step(run_dir), "uses_base": engine.method.uses_base,
+                      "policy": recorded_rollouts(engine, "eval", episodes)}
+        label = _base_label(info, checkpoint)
+        if engine.method.uses_base and "base" not in record and want_base(label):
+            # the checkpoint's base itself (a method's own EVAL_BASE may be another policy: FISH's VINN)
+            progress(f"smoothness: {info['task']} {label} on seed {info['seed']}'s episodes")
+            record["base"] = {"label": label, "rows": recorded_rollouts(engine, "eval_base", episodes,
+                                                                        policy=engine.method.eval_base.act)}
+    finally:
+        engine.close()
+    rundir.write_json(run_dir / RECORD, record)
+    return record
+
+
+def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = False, progress=print) -> pd.DataFrame:
     """One row per rolled-out episode: task, policy (a method/variant, or ``base``), seed, success,
-    length, first_diff, jerk. Done runs whose final checkpoint or base is not on this machine are
-    left out, each said through ``progress``; none left is an error."""
-    rows, bases_done = [], set()
+    length, first_diff, jerk. A run's own record serves where it holds ``episodes`` episodes of
+    its final policy (``rerun``: rolled out again where possible); each base checkpoint is rolled
+    out once, on the seeds of the first run that has or can give its rows. Done runs with neither
+    a record nor their checkpoint and base here are left out, each said through ``progress``;
+    none left is an error."""
     runs = [d for d in rundir.find_runs(root) if (d / rundir.DONE).exists()]
     if not runs:
         raise BenchError(f"no done runs under {root}")
-    skipped = []  # runs whose checkpoint or base is not on this machine (a study pooled across machines)
+    records, skipped = [], []  # skipped: runs whose checkpoint or base is not on this machine
     for run_dir in runs:
         info = rundir.read_json(run_dir / rundir.INFO)
         if info.get("method") == "base":
             continue
-        try:
-            engine, checkpoint, info = engine_from_run(run_dir, episodes)
-        except BenchError as error:
-            skipped.append(str(error))
-            progress(f"smoothness: skipped {error}")
-            continue
-        try:
-            label = f"{info['method']}/{run_dir.parent.name}"
-            progress(f"smoothness: {info['task']} {label} seed={info['seed']}")
-            for row in recorded_rollouts(engine, "eval", episodes):
-                rows.append({"task": info["task"], "policy": label, "seed": info["seed"], **row})
-            if base and engine.method.uses_base and checkpoint not in bases_done:
-                bases_done.add(checkpoint)
-                # the checkpoint's base itself (a method's own EVAL_BASE may be another policy: FISH's VINN)
-                for row in recorded_rollouts(engine, "eval_base", episodes, policy=engine.method.eval_base.act):
-                    rows.append({"task": info["task"], "policy": f"base ({Path(checkpoint).parent.parent.name})",
-                                 "seed": info["seed"], **row})
-        finally:
-            engine.close()
+        record = None if rerun else read_record(run_dir, episodes)
+        if record is not None:
+            progress(f"smoothness: {info['task']} {info['method']}/{run_dir.parent.name} seed={info['seed']} "
+                     f"(recorded)")
+        records.append((run_dir, info, record))
+    bases = {r["base"]["label"] for _, _, r in records if r is not None and "base" in r}
+    rows, drawn = [], set()
+    for run_dir, info, record in records:
+        checkpoint = rundir.read_json(run_dir / rundir.CONFIG).get("base_checkpoint")
+        base_missing = (base and (record is None or record.get("uses_base")) and "base" not in (record or {})
+                        and _base_label(info, checkpoint) not in bases)
+        if record is None or base_missing:
+            try:
+                record = _roll_out(run_dir, episodes, record, lambda label: base and label not in bases, progress)
+            except BenchError as error:
+                if record is None:
+                    skipped.append(str(error))
+                    progress(f"smoothness: skipped {error}")
+                    continue
+            if "base" in record:
+                bases.add(record["base"]["label"])
+        keys = {"task": info["task"], "seed": info["seed"]}
+        rows += [{**keys, "policy": f"{info['method']}/{run_dir.parent.name}", **row} for row in record["policy"]]
+        if base and "base" in record and record["base"]["label"] not in drawn:  # once, if two machines rolled it
+            drawn.add(record["base"]["label"])
+            rows += [{**keys, "policy": record["base"]["label"], **row} for row in record["base"]["rows"]]
     if not rows:
         raise BenchError(f"nothing under {root} to roll out: {skipped[0]}"
                          + (f" (and {len(skipped) - 1} more runs)" if len(skipped) > 1 else ""))

@@ -41,9 +41,10 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     learned, base = rows["policy_decorator/mlp"], next(r for p, r in rows.items() if p.startswith("base"))
     assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
     assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # the run is untouched
-    copy = out.parent / "seed=1"  # a done run whose checkpoints stayed on another machine: left out, said so
-    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("checkpoints"))
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after.pop("smoothness.json") and after == before  # the run untouched, its rollouts kept beside it
+    copy = out.parent / "seed=1"  # a done run whose checkpoints stayed on another machine, never rolled out: left out
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("checkpoints", "smoothness.json"))
     result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4",
                              "--json"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-1500:]
@@ -51,11 +52,42 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     assert f"skipped {copy}: no checkpoint to roll out" in result.stderr
     with open(ckpt, "ab") as f:  # other weights at the same path (the base retrained elsewhere)
         f.write(b"\0")
-    result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4"],
-                            capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(tmp_path / "sweep"), "--episodes", "4",
+                             "--rerun"], capture_output=True, text=True)
     assert result.returncode != 0 and "nothing under" in result.stderr
     assert "is not the one it ran with (sha256" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_runs_recorded_rollouts_serve_where_its_checkpoint_is_gone(tmp_path):
+    from tests.methods.test_online import TINY, tiny_base
+
+    root = tmp_path / "sweep"
+    out = root / "adroit/Door/policy_decorator/mlp/seed=0"
+    sets = [arg for item in TINY for arg in ("--set", item)]
+    done = subprocess.run([sys.executable, "-m", "bench.cli", "train", "adroit/Door", "--method", "policy_decorator",
+                           "--base", "mlp", "--base-ckpt", str(tiny_base(tmp_path)), "--steps", "400",
+                           "--out", str(out), *sets], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-1500:]
+
+    def smoothness(*extra):
+        return subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(root), "--json", *extra],
+                              capture_output=True, text=True)
+
+    rolled = smoothness("--episodes", "4")
+    assert rolled.returncode == 0, rolled.stderr[-1500:]
+    record = json.loads((out / "smoothness.json").read_text())
+    assert (record["episodes"], record["env_step"], len(record["policy"]), len(record["base"]["rows"])) == (4, 400, 4, 4)
+    shutil.rmtree(out / "checkpoints")  # the run's checkpoints stayed on another machine; its record came with it
+    again = smoothness("--episodes", "4")
+    assert again.returncode == 0 and json.loads(again.stdout) == json.loads(rolled.stdout)
+    assert "(recorded)" in again.stderr
+    shutil.copytree(out, out.parent / "seed=1")  # two records holding the same base: its rows count once
+    pooled = {r["policy"]: r["episodes"] for r in json.loads(smoothness("--episodes", "4").stdout)}
+    assert sorted(pooled.values()) == [4, 8] and pooled["policy_decorator/mlp"] == 8
+    other = smoothness("--episodes", "3")  # the records hold 4 episodes, and nothing is here to roll out 3
+    assert other.returncode != 0 and "no checkpoint to roll out" in other.stderr
+    assert "Traceback" not in other.stderr
 
 
 def test_the_base_row_is_the_checkpoints_base_even_from_a_fish_run_whose_step_0_is_vinn(tmp_path):
