@@ -68,6 +68,11 @@ def _colors(labels: list[str]) -> dict[str, tuple]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
 
 
+def _legend_inches(labels: list[str]) -> float:
+    """The width a legend of ``labels`` beside the axes takes, at matplotlib's default font size."""
+    return 0.6 + 0.075 * max(len(label) for label in labels)
+
+
 def _cell(curves: pd.DataFrame, task: str, method: str, variant: str) -> pd.DataFrame | None:
     """The seeds x steps curves of one (task, method, variant), or None if it has none."""
     try:
@@ -90,8 +95,8 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
     colors = colors or _colors([a[2] for a in algos])
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    # one panel keeps its legend at its side, the figure widened by the longest label's width
-    legend_width = 0.6 + 0.075 * max(20, *(len(a[2]) for a in algos)) if cols == 1 else 0.0
+    # one panel keeps its legend at its side (the figure widened for it; the dashed base line's label too)
+    legend_width = _legend_inches([a[2] for a in algos] + ["base policy (step 0)"]) if cols == 1 else 0.0
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + legend_width, 3.3 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         task_rows = curves.xs(task, level="task")
@@ -233,7 +238,7 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
         algos = [(m, v, _variant_label(m, v)) for m, v, _ in algos]
     colors = _colors([a[2] for a in algos])
     width = 0.8 / len(algos)
-    legend_inches = 0.6 + 0.075 * max(len(a[2]) for a in algos)
+    legend_inches = _legend_inches([a[2] for a in algos])
     fig, ax = plt.subplots(figsize=(min(24.0, max(3.0, len(tasks) * (0.22 * len(algos) + 0.5)) + legend_inches), 3.6),
                            layout="constrained")
     rng = np.random.default_rng(0)
