@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The study's background queues, as the sessions run them, one core each: `bash queue.sh calql`
-# (Cal-QL on the modified base: about 2.4 h a seed here, most of it its 20k offline updates, so
+# (Cal-QL on the modified base: 2.5 h a seed with a core to itself, 2.2 h of it offline updates, so
 # start it first in a session for a seed to finish in it), beside `bash queue.sh ft` (the
 # fine-tuning methods on the modified base, FISH on the plain one) or `bash queue.sh plain`
 # (Policy Decorator, Residual RL, JSRL on the plain base). Each `bench run` adds one seed per
