@@ -339,10 +339,12 @@ def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
         ax.set_xlim(0.0, 1.0)  # the whole probability range, with 0.5 (no improvement) in the middle
         ax.axvline(0.5, ls="--", color="0.5", lw=1)
         # the numbers beside each baseline's name: an interval at 1.00 [1.00, 1.00] draws no bar
-        numbers = [f"{poi['point'][p]:.2f} [{np.ravel(poi['ci'][p])[0]:.2f}, {np.ravel(poi['ci'][p])[1]:.2f}]"
-                   for p in pairs]
         twin = next(other for other in ax.figure.axes if other is not ax)
-        twin.set_yticklabels([f"{label.get_text()}  {n}" for label, n in zip(twin.get_yticklabels(), numbers)])
+        labels = []
+        for label, pair in zip(twin.get_yticklabels(), pairs):
+            low, high = np.ravel(poi["ci"][pair])
+            labels.append(f"{label.get_text()}  {poi['point'][pair]:.2f} [{low:.2f}, {high:.2f}]")
+        twin.set_yticklabels(labels)
         figures.append(("improvement", ax.figure))
     return figures
 

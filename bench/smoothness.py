@@ -152,9 +152,9 @@ def _base_label(info: dict, checkpoint: str | None) -> str:
     return f"base ({key}, {digest[:8]})" if digest else f"base ({key})"
 
 
-def _roll_out(run_dir: Path, episodes: int, record: dict | None, want_base, progress) -> dict:
-    """Roll out what ``record`` lacks (the run's policy; its base, if ``want_base(label)``) and
-    write the run's record; raises BenchError where the checkpoint or base is not here."""
+def _roll_out(run_dir: Path, episodes: int, record: dict | None, with_base: bool, progress) -> dict:
+    """Roll out what ``record`` lacks (the run's policy; its base, if ``with_base``) and write the
+    run's record; raises BenchError where the checkpoint or base is not here."""
     engine, checkpoint, info = engine_from_run(run_dir, episodes)
     try:
         if record is None:
@@ -162,7 +162,7 @@ def _roll_out(run_dir: Path, episodes: int, record: dict | None, want_base, prog
             record = {"episodes": episodes, "env_step": _final_step(run_dir), "uses_base": engine.method.uses_base,
                       "policy": recorded_rollouts(engine, "eval", episodes)}
         label = _base_label(info, checkpoint)
-        if engine.method.uses_base and "base" not in record and want_base(label):
+        if with_base and engine.method.uses_base and "base" not in record:
             # the checkpoint's base itself (a method's own EVAL_BASE may be another policy: FISH's VINN)
             progress(f"smoothness: {info['task']} {label} on seed {info['seed']}'s episodes")
             record["base"] = {"label": label, "rows": recorded_rollouts(engine, "eval_base", episodes,
@@ -197,11 +197,11 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
     rows, drawn = [], set()
     for run_dir, info, record in records:
         checkpoint = rundir.read_json(run_dir / rundir.CONFIG).get("base_checkpoint")
-        base_missing = (base and (record is None or record.get("uses_base")) and "base" not in (record or {})
-                        and _base_label(info, checkpoint) not in bases)
-        if record is None or base_missing:
+        with_base = (base and _base_label(info, checkpoint) not in bases
+                     and (record is None or (record.get("uses_base") and "base" not in record)))
+        if record is None or with_base:
             try:
-                record = _roll_out(run_dir, episodes, record, lambda label: base and label not in bases, progress)
+                record = _roll_out(run_dir, episodes, record, with_base, progress)
             except BenchError as error:
                 if record is None:
                     skipped.append(str(error))
