@@ -8,12 +8,14 @@ task, a run's whole curve together) and percentile CIs, but computed for all rep
 in NumPy: rliable calls the metric once per replicate (per task and replicate for the
 probability of improvement), which took 16-260 s per figure for 9 methods x 8 tasks x 10 seeds.
 tests/bench/test_sweep.py checks the point estimates equal rliable's and the CIs agree to
-bootstrap noise. Draws come from a generator seeded per call (not the global NumPy state), and
-results are cached on disk keyed by a hash of the inputs.
+bootstrap noise. Each algorithm's draws come from its own generator, seeded by its name (not
+the global NumPy state, nor a stream shared with the other algorithms), and each algorithm's
+result is cached on disk keyed by a hash of its inputs.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import pickle
@@ -104,14 +106,19 @@ def _check_final(scores: dict[str, np.ndarray]) -> None:
             raise BenchError(f"{name}: final scores must be (runs, tasks), got {s.shape}")
 
 
-def _per_algorithm(kind: str, scores: dict, stat, reps: int, cache_dir: Path | None) -> dict:
-    def compute():
-        rng = np.random.default_rng(SEED)
-        results = {name: _bootstrap(stat, arrays if isinstance(arrays, tuple) else (arrays,), reps, rng)
-                   for name, arrays in scores.items()}
-        return {"point": {n: r[0] for n, r in results.items()}, "ci": {n: r[1] for n, r in results.items()}}
+def _generator(name: str) -> np.random.Generator:
+    """The bootstrap draws of one algorithm, seeded by SEED and its name: its CI depends on its
+    own scores alone, not on which others share the table or how many seeds they have."""
+    return np.random.default_rng([SEED, int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")])
 
-    return _cached(cache_dir, {"kind": kind, "reps": reps, "seed": SEED, "scores": scores}, compute)
+
+def _per_algorithm(kind: str, scores: dict, stat, reps: int, cache_dir: Path | None) -> dict:
+    results = {}
+    for name, arrays in scores.items():
+        arrays = arrays if isinstance(arrays, tuple) else (arrays,)
+        key = {"kind": kind, "reps": reps, "seed": SEED, "name": name, "scores": arrays}
+        results[name] = _cached(cache_dir, key, functools.partial(_bootstrap, stat, arrays, reps, _generator(name)))
+    return {"point": {n: r[0] for n, r in results.items()}, "ci": {n: r[1] for n, r in results.items()}}
 
 
 def interval_estimates(scores: dict[str, np.ndarray], reps: int = 10_000, cache_dir: Path | None = None) -> dict:

@@ -274,7 +274,9 @@ def _intervals_figure(final: dict, names: list[str], colors: dict, title: str, r
                                                 "Optimality gap"], algorithms=names, colors=colors,
                                                 xlabel="final success rate", subfigure_width=3.2,
                                                 row_height=0.5, xlabel_y_coordinate=-0.9 / len(names))
-    fig.suptitle(f"{title}, final success, 95% stratified bootstrap CIs", y=1 + 0.8 / len(names),
+    axes = fig.axes  # centred over the panels, not the figure: long labels widen it to the left
+    middle = (axes[0].get_position().x0 + axes[-1].get_position().x1) / 2
+    fig.suptitle(f"{title}, final success, 95% stratified bootstrap CIs", x=middle, y=1 + 0.8 / len(names),
                  fontsize=11)  # offsets in figure fractions: the figure is 0.5 inch per algorithm tall
     return fig
 

@@ -255,9 +255,13 @@ def test_rliable_intervals_are_reproducible_and_cached(tmp_path):
         assert np.array_equal(first["ci"][name], second["ci"][name])
         assert (first["ci"][name][1] - first["ci"][name][0] > 0).all()  # not a zero-width (swapped-axes) CI
     cached = aggregate.interval_estimates(scores, reps=300, cache_dir=tmp_path)
-    assert len(list(tmp_path.glob("rliable_*.pkl"))) == 1
+    assert len(list(tmp_path.glob("rliable_*.pkl"))) == 2  # one per algorithm
     again = aggregate.interval_estimates(scores, reps=300, cache_dir=tmp_path)
     assert np.array_equal(cached["ci"]["a"], again["ci"]["a"])
+    # an algorithm's CI is its own: another gaining seeds, or a new one joining, leaves it as it was
+    grown = {"c": rng.random((4, 3)), "a": rng.random((9, 3)), "b": scores["b"]}
+    for cache in (None, tmp_path):
+        assert np.array_equal(aggregate.interval_estimates(grown, reps=300, cache_dir=cache)["ci"]["b"], first["ci"]["b"])
     with pytest.raises(BenchError, match="must be \\(runs, tasks\\)"):
         aggregate.interval_estimates({"a": rng.random(5)}, reps=10)
 
