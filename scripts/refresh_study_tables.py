@@ -1,6 +1,6 @@
 """Refresh a study README's tables from its done runs, for studies that grow across sessions.
 
-    python scripts/refresh_study_tables.py results/pen_comparison [--runs-table]
+    python scripts/refresh_study_tables.py results/pen_comparison [--runs-table] [--smoothness 50]
 
 Each markdown table in DIR/README.md is replaced by the output of the `bench table DIR --done`
 variant (plain, --intervals, --curves, --timing) whose columns include all of the README
@@ -8,7 +8,9 @@ table's columns, projected onto them (a README may leave out columns such as tas
 tables that match none stay as they are. ``--runs-table`` also rewrites the table whose header
 starts with ``| group | runs |``: per method and variant, the commit each run.json records and
 which base weights it ran (B2: a checkpoint in DIR/bases/, by its recorded sha256; B1: the
-earlier weights, from before run.json recorded the digest).
+earlier weights, from before run.json recorded the digest). ``--smoothness N`` also refreshes the
+table of `bench smoothness DIR --episodes N` (which rolls out the done runs not yet recorded whose
+checkpoints are on this machine, and reports every run's record).
 """
 
 from __future__ import annotations
@@ -45,12 +47,19 @@ def tables(lines: list[str]) -> list[tuple[int, int]]:
     return found
 
 
-def bench_tables(study: Path) -> list[list[str]]:
-    """The study's tables as `bench table` prints them, each as its lines."""
+def bench_tables(study: Path, smoothness_episodes: int | None = None) -> list[list[str]]:
+    """The study's tables as `bench table` (and `bench smoothness`) print them, each as its lines."""
+    commands = [["table", str(study), "--done", *extra] for extra in VARIANTS]
+    if smoothness_episodes:
+        commands.append(["smoothness", str(study), "--episodes", str(smoothness_episodes)])
     out = []
-    for extra in VARIANTS:
-        text = subprocess.run([sys.executable, "-m", "bench.cli", "table", str(study), "--done", *extra],
-                              check=True, capture_output=True, text=True).stdout.splitlines()
+    for command in commands:
+        done = subprocess.run([sys.executable, "-m", "bench.cli", *command], capture_output=True, text=True)
+        if done.returncode == 2:  # a user error, e.g. no run with timing yet: that table stays as it is
+            print(f"refresh: skipped `bench {' '.join(command)}`: {done.stderr.strip()}", file=sys.stderr)
+            continue
+        done.check_returncode()
+        text = done.stdout.splitlines()
         out += [text[a:b] for a, b in tables(text)]
     return out
 
@@ -84,10 +93,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("study", type=Path)
     parser.add_argument("--runs-table", action="store_true")
+    parser.add_argument("--smoothness", type=int, metavar="EPISODES", help="refresh the bench smoothness table too")
     args = parser.parse_args()
     readme = args.study / "README.md"
     lines = readme.read_text().splitlines()
-    fresh = bench_tables(args.study)
+    fresh = bench_tables(args.study, args.smoothness)
     for first, end in reversed(tables(lines)):
         keep = columns(lines[first])
         if args.runs_table and keep[:2] == ["group", "runs"]:

@@ -1,0 +1,37 @@
+"""scripts/refresh_study_tables.py: a growing study's README tables rewritten from its runs."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from synthetic_results import write_run  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_a_readme_table_is_rewritten_from_the_done_runs_on_its_own_columns_and_the_rest_stays(tmp_path):
+    steps = np.array([0, 100, 200])
+    for seed, final in enumerate([0.8, 0.6]):
+        write_run(tmp_path / "adroit/Pen/policy_decorator/mlp" / f"seed={seed}", "adroit/Pen", "policy_decorator",
+                  seed, np.array([0.5, 0.4, final]), steps)
+    write_run(tmp_path / "adroit/Pen/residual_rl/mlp/seed=0", "adroit/Pen", "residual_rl", 0,
+              np.array([0.5, 0.1, 0.2]), steps)
+    write_run(tmp_path / "adroit/Pen/residual_rl/mlp/seed=1", "adroit/Pen", "residual_rl", 1,
+              np.array([0.5, 0.1, 0.9]), steps[:2], status="running")  # not done: left out
+    prose = ["# a study", "", "Policy Decorator is ahead.", ""]
+    other = ["| x | y |", "|---|---|", "| 1 | 2 |"]
+    stale = ["| method | n | base -> final |", "|---|---|---|", "| policy_decorator | 1 | 0.50 -> 0.80 |"]
+    runs = ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|", "| old | 1 | x |"]
+    (tmp_path / "README.md").write_text("\n".join(prose + stale + [""] + other + [""] + runs) + "\n")
+    subprocess.run([sys.executable, str(ROOT / "scripts/refresh_study_tables.py"), str(tmp_path), "--runs-table"],
+                   check=True, cwd=ROOT)
+    lines = (tmp_path / "README.md").read_text().splitlines()
+    assert lines[:4] == prose
+    assert lines[4:8] == ["| method | n | base -> final |", "|---|---|---|",
+                          "| policy_decorator | 2 | 0.50 -> 0.70 ± 0.10 |", "| residual_rl | 1 | 0.50 -> 0.20 ± 0.00 |"]
+    assert lines[9:12] == other  # a table bench does not print stays as it is
+    assert lines[13:] == ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|",
+                          "| policy_decorator (mlp) | 2 | ?, B1 (seeds 0, 1) |", "| residual_rl (mlp) | 1 | ?, B1 (seeds 0) |"]
