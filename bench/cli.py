@@ -470,6 +470,16 @@ def cmd_table(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from pathlib import Path
+
+    from bench.reproduce import render, reproduce
+
+    result = reproduce(Path(args.run_dir), steps=args.steps, keep_checkpoints=args.keep_checkpoints)
+    print(render(result))
+    return 1 if result.difference else 0
+
+
 def cmd_smoothness(args) -> int:
     from pathlib import Path
 
@@ -674,6 +684,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "runs' smoothness.json")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_smoothness)
+
+    p = sub.add_parser("reproduce", help="rerun a finished run from its own records and compare its numbers")
+    p.add_argument("run_dir", help="a finished run's directory (its config.json, run.json, eval.csv, train.csv)")
+    p.add_argument("--steps", type=int, default=None, help="rerun only its first STEPS env steps (default: all)")
+    p.add_argument("--keep-checkpoints", action="store_true", help="a rerun that matches leaves its checkpoints in "
+                   "RUN_DIR (they are not in git; bench smoothness rolls out the final one)")
+    p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("quickstart", help="the default job: a Pen base trained, then improved by Policy Decorator")
     p.add_argument("--demos", default=None, help="a local Pen demonstration file instead of the Minari download")

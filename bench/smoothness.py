@@ -122,7 +122,7 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
     engine = build_engine(resolved, ReadOnlyStore(run_dir), make_base, chunk, progress=False, demos=demos)
     if not engine.resume():
         engine.close()
-        raise BenchError(f"{run_dir}: no checkpoint to roll out (checkpoints are not in git; rerun the run)")
+        raise BenchError(f"{run_dir}: no checkpoint to roll out (checkpoints are not in git: `bench reproduce RUN_DIR --keep-checkpoints` makes it again)")
     return engine, stored.get("base_checkpoint"), info
 
 
