@@ -137,7 +137,8 @@ def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = 
 
 
 def _keep(rerun_dir: Path, run_dir: Path) -> bool:
-    """Move the rerun's checkpoints into the stored run (False where it has its own already)."""
+    """Copy the rerun's checkpoints into the stored run, whole under a temporary name and then
+    renamed (False where it has its final checkpoint already)."""
     target = run_dir / rundir.CHECKPOINT.parent
     with rundir.RunLock(run_dir):
         if (run_dir / rundir.CHECKPOINT).exists():
