@@ -475,7 +475,8 @@ def cmd_reproduce(args) -> int:
 
     from bench.reproduce import render, reproduce
 
-    result = reproduce(Path(args.run_dir), steps=args.steps, keep_checkpoints=args.keep_checkpoints)
+    result = reproduce(Path(args.run_dir), steps=args.steps, keep_checkpoints=args.keep_checkpoints,
+                       base_checkpoint=args.base_ckpt)
     print(render(result))
     return 1 if result.difference else 0
 
@@ -688,6 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="rerun a finished run from its own records and compare its numbers")
     p.add_argument("run_dir", help="a finished run's directory (its config.json, run.json, eval.csv, train.csv)")
     p.add_argument("--steps", type=int, default=None, help="rerun only its first STEPS env steps (default: all)")
+    p.add_argument("--base-ckpt", default=None, help="a copy of the run's base elsewhere than its recorded path "
+                   "(checked by the sha256 run.json records)")
     p.add_argument("--keep-checkpoints", action="store_true", help="a rerun that matches leaves its checkpoints in "
                    "RUN_DIR (they are not in git; bench smoothness rolls out the final one)")
     p.set_defaults(func=cmd_reproduce)

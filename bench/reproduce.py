@@ -54,15 +54,16 @@ def _machine_warnings(provenance: dict) -> list[str]:
     return warnings
 
 
-def _base_checkpoint(info: dict, stored: dict) -> str | None:
-    """The run's base checkpoint, checked to be the very weights it ran on."""
+def _base_checkpoint(info: dict, stored: dict, elsewhere: str | Path | None = None) -> str | None:
+    """The run's base checkpoint (or a copy of it ``elsewhere``), checked to be the very weights
+    it ran on."""
     base = info.get("base_policy") or {}
-    path = base.get("checkpoint") or stored.get("base_checkpoint")
+    path = elsewhere or base.get("checkpoint") or stored.get("base_checkpoint")
     if not path:
         return None
     if not Path(path).exists():
-        raise BenchError(f"the run's base checkpoint {path} is not on this machine: put it there "
-                         "(a study's README says where its bases come from)")
+        raise BenchError(f"the run's base checkpoint {path} is not on this machine: put it there or name a copy "
+                         "with --base-ckpt (a study's README says where its bases come from)")
     if base.get("sha256") and file_sha256(path) != base["sha256"]:
         raise BenchError(f"{path} is not the base the run used (sha256 {base['sha256'][:12]}...): "
                          "the same recipe retrained gives other weights")
@@ -94,8 +95,10 @@ def _first_difference(stored: list, rerun: list, what: str) -> str | None:
 
 
 def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = False,
-              scratch: Path | None = None, progress: bool = True) -> Reproduction:
-    """Rerun the finished run in ``run_dir`` (its first ``steps`` env steps, or all) and compare."""
+              base_checkpoint: str | Path | None = None, scratch: Path | None = None,
+              progress: bool = True) -> Reproduction:
+    """Rerun the finished run in ``run_dir`` (its first ``steps`` env steps, or all) and compare;
+    ``base_checkpoint``: a copy of its base at another path than the recorded one."""
     run_dir = Path(run_dir)
     state = rundir.inspect(run_dir)
     if state.status != "done":
@@ -108,7 +111,7 @@ def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = 
         raise BenchError(f"--steps must be between 1 and the run's {total:,} env steps, got {steps}")
     if keep_checkpoints and steps != total:
         raise BenchError("--keep-checkpoints needs the whole run (its final checkpoint): leave out --steps")
-    base_checkpoint = _base_checkpoint(info, stored)
+    base_checkpoint = _base_checkpoint(info, stored, base_checkpoint)
     plugins = [p["path"] if isinstance(p, dict) else p for p in info.get("plugins") or []]
     own_scratch = scratch is None
     scratch = Path(tempfile.mkdtemp(prefix="bench-reproduce-")) if own_scratch else Path(scratch)
@@ -117,14 +120,21 @@ def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = 
         summary = train_online(config["task"], config["method_name"], base=config["base"] or "bet",
                                seed=int(config["seed"]), profile=info.get("profile", config["base_profile"]),
                                steps=steps, overrides=stored_overrides(config, skip=("engine.total_steps",)),
-                               out=rerun_dir, base_checkpoint=base_checkpoint, demos=stored.get("demos"),
+                               out=rerun_dir, base_checkpoint=str(base_checkpoint) if base_checkpoint else None,
+                               demos=stored.get("demos"),
                                plugins=plugins, progress=progress)
         if summary["status"] != "done":
             raise BenchError(f"the rerun {summary['status']}: {summary.get('error')}")
         evals = _eval_rows(run_dir / rundir.EVALS, steps)
         train = _train_rows(run_dir / rundir.TRAIN, steps)
-        difference = (_first_difference(evals, _eval_rows(rerun_dir / rundir.EVALS, steps), "evaluations")
-                      or _first_difference(train, _train_rows(rerun_dir / rundir.TRAIN, steps), "training log"))
+        rerun_evals = _eval_rows(rerun_dir / rundir.EVALS, steps)
+        rerun_train = _train_rows(rerun_dir / rundir.TRAIN, steps)
+        if steps < total:  # a shortened rerun ends with an evaluation and a log row the stored run has not there
+            eval_grid, train_grid = {r["env_step"] for r in evals}, {r[0] for r in train}
+            rerun_evals = [r for r in rerun_evals if r["env_step"] in eval_grid]
+            rerun_train = [r for r in rerun_train if r[0] in train_grid]
+        difference = (_first_difference(evals, rerun_evals, "evaluations")
+                      or _first_difference(train, rerun_train, "training log"))
         result = Reproduction(run_dir, steps, total, len(evals), len(train), difference,
                               float(evals[-1]["success_once"]) if evals else None,
                               _machine_warnings(info.get("provenance") or {}))

@@ -1,6 +1,6 @@
 """Engine changes keep the committed study's numbers: the start of a stored Policy Decorator run
-(results/pen_comparison), replayed from its own config.json and base checkpoint, logs exactly
-the rows the stored run logged. Floats depend on the CPU, so the replay runs only on the CPU
+(results/pen_comparison), replayed by `bench reproduce --steps` from its own config.json and
+base checkpoint, logs exactly the rows the stored run logged. Floats depend on the CPU, so the replay runs only on the CPU
 model and torch build that produced the run, and only with the very base it ran on (its
 run.json records the checkpoint's sha256; the study's bases are committed beside it, since the
 same recipe retrained on another machine gives other weights); elsewhere it says why it is
@@ -8,26 +8,19 @@ skipped."""
 
 from __future__ import annotations
 
-import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from bench.training import cpu_model, cpu_signature, file_sha256, stored_overrides
+from bench.training import cpu_model, cpu_signature, file_sha256
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "results" / "pen_comparison"
 REPLAY_STEPS = 4000  # two training-log rows, the first 2000 with updates
-
-
-def _rows(path: Path, upto: int) -> list[tuple]:
-    """The training log's rows up to env step ``upto``, without the ones that time the machine."""
-    with open(path) as f:
-        return [(r["env_step"], r["key"], r["value"]) for r in csv.DictReader(f)
-                if int(r["env_step"]) <= upto and r["key"] != "sps" and not r["key"].endswith("_seconds")]
 
 
 def _stored_run() -> Path | None:
@@ -55,7 +48,6 @@ def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
     if stored_dir is None:
         pytest.skip(f"no finished stored run under {STUDY} records its base checkpoint's digest")
     run = json.loads((stored_dir / "run.json").read_text())
-    config = json.loads((stored_dir / "config.json").read_text())["config"]
     provenance = run["provenance"]
     import torch
 
@@ -67,17 +59,8 @@ def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
     checkpoint = _base_checkpoint(run["base_policy"]["checkpoint"], run["base_policy"]["sha256"])
     if checkpoint is None:
         pytest.skip(f"the stored run's base (sha256 {run['base_policy']['sha256'][:12]}) is not on this machine")
-    command = [sys.executable, "-m", "bench.cli", "train", config["task"], "--method", config["method_name"],
-               "--base", config["base"], "--base-ckpt", str(checkpoint), "--seed", str(config["seed"]),
-               "--profile", run["profile"], "--steps", str(REPLAY_STEPS), "--out", str(tmp_path / "replay"),
-               *[arg for item in stored_overrides(config, skip=("engine.total_steps",)) for arg in ("--set", item)]]
-    done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
-    assert done.returncode == 0, done.stderr[-2000:]
-    stored = _rows(stored_dir / "train.csv", REPLAY_STEPS)
-    assert len(stored) > 10 and _rows(tmp_path / "replay" / "train.csv", REPLAY_STEPS) == stored
-    with open(stored_dir / "eval.csv") as f:
-        stored_step0 = next(csv.DictReader(f))
-    with open(tmp_path / "replay" / "eval.csv") as f:
-        replayed_step0 = next(csv.DictReader(f))
-    assert {k: replayed_step0[k] for k in ("success_once", "return", "length")} == \
-        {k: stored_step0[k] for k in ("success_once", "return", "length")}
+    done = subprocess.run([sys.executable, "-m", "bench.cli", "reproduce", str(stored_dir), "--steps", str(REPLAY_STEPS),
+                           "--base-ckpt", str(checkpoint)], capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, (done.stdout + done.stderr)[-2000:]
+    rows = re.search(r"reproduced, (\d+) evaluations and (\d+) training-log rows", done.stdout)
+    assert rows and int(rows[1]) == 1 and int(rows[2]) > 10, done.stdout  # the step-0 evaluation; the log's rows
