@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.training import cpu_model, cpu_signature, file_sha256
+from bench.training import file_sha256
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "results" / "pen_comparison"
@@ -49,13 +49,11 @@ def test_the_start_of_a_stored_policy_decorator_run_replays_exactly(tmp_path):
         pytest.skip(f"no finished stored run under {STUDY} records its base checkpoint's digest")
     run = json.loads((stored_dir / "run.json").read_text())
     provenance = run["provenance"]
-    import torch
+    from bench.reproduce import _machine_warnings
 
-    stored_cpu = provenance.get("cpu_signature", provenance["cpu"])  # runs before 2026-12-21 record the name only
-    this_cpu = cpu_signature() if "cpu_signature" in provenance else cpu_model()
-    if stored_cpu != this_cpu or provenance["packages"]["torch"] != torch.__version__:
-        pytest.skip(f"the stored run's floats are {stored_cpu} / torch {provenance['packages']['torch']}'s; "
-                    f"this is {this_cpu} / torch {torch.__version__}")
+    unlike = _machine_warnings(provenance)  # the floats are the stored run's only on its CPU and torch build
+    if unlike:
+        pytest.skip("; ".join(unlike))
     checkpoint = _base_checkpoint(run["base_policy"]["checkpoint"], run["base_policy"]["sha256"])
     if checkpoint is None:
         pytest.skip(f"the stored run's base (sha256 {run['base_policy']['sha256'][:12]}) is not on this machine")
