@@ -8,7 +8,8 @@ table's columns, projected onto them (a README may leave out columns such as tas
 tables that match none stay as they are. ``--runs-table`` also rewrites the table whose header
 starts with ``| group | runs |``: per method and variant, the commit each run.json records and
 which base weights it ran (B2: a checkpoint in DIR/bases/, by its recorded sha256; B1: the
-earlier weights, from before run.json recorded the digest). ``--smoothness N`` also refreshes the
+earlier weights, from before run.json recorded the digest), and each seed's success at its first
+and last evaluation. ``--smoothness N`` also refreshes the
 table of `bench smoothness DIR --episodes N` (which rolls out the done runs not yet recorded whose
 checkpoints are on this machine, and reports every run's record).
 """
@@ -74,18 +75,24 @@ def project(table: list[str], keep: list[str]) -> list[str]:
 def runs_table(study: Path) -> list[str]:
     pinned = {hashlib.sha256(p.read_bytes()).hexdigest() for p in (study / "bases").glob("*.pt")}
     groups: dict[tuple[str, str], dict[tuple[str, str], list[int]]] = defaultdict(lambda: defaultdict(list))
-    for run, _ in _scan(study):  # the runs `bench table --done` counts
+    success: dict[tuple[str, str], dict[int, str]] = defaultdict(dict)
+    for run, evals in _scan(study):  # the runs `bench table --done` counts
         if run["status"] != "done":
             continue
         info = rundir.read_json(Path(run["run_dir"]) / rundir.INFO)
         weights = "B2" if (info.get("base_policy") or {}).get("sha256") in pinned else "B1"
         commit = (info.get("provenance") or {}).get("git_commit", "?")[:7]
-        groups[(run["method"], run["variant"])][(commit, weights)].append(run["seed"])
-    lines = ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|"]
-    for (method, variant), by in sorted(groups.items()):
+        group = (run["method"], run["variant"])
+        groups[group][(commit, weights)].append(run["seed"])
+        first, last = (float(evals[i]["success_once"]) for i in (0, -1))
+        success[group][run["seed"]] = f"{run['seed']}: {first:.2f} -> {last:.2f}"
+    lines = ["| group | runs | commit recorded in run.json, base weights (seeds) | success by seed, step 0 -> final |",
+             "|---|---|---|---|"]
+    for group, by in sorted(groups.items()):
         parts = [f"{c}, {w} (seeds {', '.join(map(str, sorted(s)))})"
                  for (c, w), s in sorted(by.items(), key=lambda kv: min(kv[1]))]
-        lines.append(f"| {method} ({variant}) | {sum(map(len, by.values()))} | {'; '.join(parts)} |")
+        seeds = "; ".join(success[group][seed] for seed in sorted(success[group]))
+        lines.append(f"| {group[0]} ({group[1]}) | {sum(map(len, by.values()))} | {'; '.join(parts)} | {seeds} |")
     return lines
 
 

@@ -33,5 +33,8 @@ def test_a_readme_table_is_rewritten_from_the_done_runs_on_its_own_columns_and_t
     assert lines[4:8] == ["| method | n | base -> final |", "|---|---|---|",
                           "| policy_decorator | 2 | 0.50 -> 0.70 ± 0.10 |", "| residual_rl | 1 | 0.50 -> 0.20 ± 0.00 |"]
     assert lines[9:12] == other  # a table bench does not print stays as it is
-    assert lines[13:] == ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|",
-                          "| policy_decorator (mlp) | 2 | ?, B1 (seeds 0, 1) |", "| residual_rl (mlp) | 1 | ?, B1 (seeds 0) |"]
+    assert lines[13:] == [
+        "| group | runs | commit recorded in run.json, base weights (seeds) | success by seed, step 0 -> final |",
+        "|---|---|---|---|",
+        "| policy_decorator (mlp) | 2 | ?, B1 (seeds 0, 1) | 0: 0.50 -> 0.80; 1: 0.50 -> 0.60 |",
+        "| residual_rl (mlp) | 1 | ?, B1 (seeds 0) | 0: 0.50 -> 0.20 |"]
