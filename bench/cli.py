@@ -484,6 +484,8 @@ def cmd_reproduce(args) -> int:
 def cmd_smoothness(args) -> int:
     from pathlib import Path
 
+    import pandas as pd
+
     from bench.smoothness import smoothness, summarise
     from bench.tables import _markdown
 
@@ -493,10 +495,12 @@ def cmd_smoothness(args) -> int:
                           progress=lambda m: print(m, file=sys.stderr, flush=True))
     frame = summarise(episodes)
     if args.json:
-        _json_out.write(json.dumps(frame.to_dict(orient="records"), indent=2) + "\n")
+        records = frame.astype(object).where(frame.notna(), None).to_dict(orient="records")  # NaN as null
+        _json_out.write(json.dumps(records, indent=2) + "\n")
         return 0
     pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
-                          jerk=frame.jerk.map("{:.4f}".format))
+                          jerk=frame.jerk.map("{:.4f}".format),
+                          jerk_vs_base=frame.jerk_vs_base.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x"))
     print(_markdown(pretty), end="")
     return 0
 

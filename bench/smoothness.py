@@ -210,10 +210,13 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
             if "base" in record:
                 bases.add(record["base"]["label"])
         keys = {"task": info["task"], "seed": info["seed"]}
-        rows += [{**keys, "policy": f"{info['method']}/{run_dir.parent.name}", **row} for row in record["policy"]]
+        its_base = _base_label(info, checkpoint) if record.get("uses_base") else None
+        rows += [{**keys, "policy": f"{info['method']}/{run_dir.parent.name}", "base": its_base, **row}
+                 for row in record["policy"]]
         if base and "base" in record and record["base"]["label"] not in drawn:  # once, if two machines rolled it
-            drawn.add(record["base"]["label"])
-            rows += [{**keys, "policy": record["base"]["label"], **row} for row in record["base"]["rows"]]
+            label = record["base"]["label"]
+            drawn.add(label)
+            rows += [{**keys, "policy": label, "base": label, **row} for row in record["base"]["rows"]]
     if not rows:
         raise BenchError(f"nothing under {root} to roll out: {skipped[0]}"
                          + (f" (and {len(skipped) - 1} more runs)" if len(skipped) > 1 else ""))
@@ -221,7 +224,16 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
 
 
 def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
-    """Per task and policy: runs, episodes, success, and the mean first difference and jerk."""
-    grouped = episodes.groupby(["task", "policy"])
-    return pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
-                         "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean()}).reset_index()
+    """Per task and policy: runs, episodes, success, the mean first difference and jerk, and
+    ``jerk_vs_base``: that jerk over the mean jerk of the bases its runs refined (each base
+    rolled out alone; NaN where none was), the paper's smoothness claim as one ratio."""
+    keys = ["task", "policy"]
+    grouped = episodes.groupby(keys)
+    frame = pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
+                          "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean()})
+    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk.mean()
+    base_jerk = pd.Series([alone.get((t, b), float("nan")) for t, b in zip(episodes.task, episodes.base)],
+                          index=episodes.index)
+    known = episodes.assign(base_jerk=base_jerk)[base_jerk.notna()].groupby(keys)
+    frame["jerk_vs_base"] = known.jerk.mean() / known.base_jerk.mean()  # NaN for groups with no base rolled out
+    return frame.reset_index()

@@ -22,6 +22,27 @@ def test_action_differences_by_hand():
     assert np.isnan(action_differences(actions[:1])[0])
 
 
+def test_jerk_vs_base_divides_by_the_bases_each_groups_runs_refined():
+    import pandas as pd
+
+    from bench.smoothness import summarise
+
+    def rows(policy, base, seed, jerks):
+        return [{"task": "t", "policy": policy, "base": base, "seed": seed, "success": 1.0, "length": 10,
+                 "first_diff": 0.1, "jerk": j} for j in jerks]
+
+    episodes = pd.DataFrame(rows("base (a)", "base (a)", 0, [1.0, 3.0]) + rows("base (b)", "base (b)", 5, [4.0])
+                            + rows("m/mlp", "base (a)", 0, [4.0, 4.0]) + rows("m/mlp", "base (b)", 5, [10.0])
+                            + rows("n/mlp", "base (c)", 1, [1.0]) + rows("sac/mlp", None, 2, [5.0]))
+    frame = summarise(episodes).set_index("policy")
+    assert frame.loc["base (a)", "jerk_vs_base"] == frame.loc["base (b)", "jerk_vs_base"] == 1.0
+    # m's episodes: jerk mean 6, against its episodes' bases 2, 2 and 4 (mean 8/3)
+    assert frame.loc["m/mlp", "jerk_vs_base"] == pytest.approx(6 / (8 / 3))
+    assert frame.loc["m/mlp", "runs"] == 2 and frame.loc["m/mlp", "episodes"] == 3
+    assert np.isnan(frame.loc["n/mlp", "jerk_vs_base"])  # its base was never rolled out
+    assert np.isnan(frame.loc["sac/mlp", "jerk_vs_base"])  # no base at all
+
+
 def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_path):
     from tests.methods.test_online import TINY, tiny_base
 
@@ -41,6 +62,7 @@ def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_p
     learned, base = rows["policy_decorator/mlp"], next(r for p, r in rows.items() if p.startswith("base"))
     assert learned["episodes"] == base["episodes"] == 4 and learned["runs"] == 1
     assert learned["jerk"] > 0 and base["jerk"] >= 0 and learned["jerk"] != base["jerk"]  # the residual moves it
+    assert learned["jerk_vs_base"] == pytest.approx(learned["jerk"] / base["jerk"]) and base["jerk_vs_base"] == 1.0
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert after.pop("smoothness.json") and after == before  # the run untouched, its rollouts kept beside it
     copy = out.parent / "seed=1"  # a done run whose checkpoints stayed on another machine, never rolled out: left out
