@@ -183,35 +183,30 @@ def timing(root, warn=print) -> pd.DataFrame:
     out["paused_seconds"] = grouped["paused_seconds"].sum()
     out["cpu"] = grouped["cpu"].agg(lambda c: ", ".join(sorted(set(c))))
     out = out.reset_index()
+    reference = out[out.method == "policy_decorator"].groupby("task").s_per_1k.mean()
+    out["vs_policy_decorator"] = out.s_per_1k / out.task.map(reference)  # NaN in a task without it
     order = sorted(range(len(out)), key=lambda i: (out.task[i], out.method[i], variant_order(out.variant[i])))
     return out.iloc[order].reset_index(drop=True)
 
 
 def render_timing(frame: pd.DataFrame, fmt: str) -> str:
     if fmt == "json":
-        return json.dumps(frame.to_dict(orient="records"), indent=2)
+        return json.dumps(frame.astype(object).where(frame.notna(), None).to_dict(orient="records"), indent=2)
     if fmt == "csv":
         return frame.to_csv(index=False)
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant, "n": frame.seeds,
         "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
+        "x policy_decorator": frame.vs_policy_decorator.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x"),
         "collect": frame.collect_per_1k.map("{:.1f}".format), "update": frame.update_per_1k.map("{:.1f}".format),
         "eval": frame.eval_per_1k.map("{:.1f}".format), "loop env-steps/s": frame.loop_sps.map("{:.0f}".format),
         "stopped, left out": [f"{s:,.0f} s in {r}/{n}" if r else "" for s, r, n in
                               zip(frame.paused_seconds, frame.paused_runs, frame.seeds)],
         "cpu": frame.cpu,
     })
-    ref = frame[frame.method == "policy_decorator"]
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
-    text = _markdown(pretty)
-    if len(ref):
-        base = float(ref.s_per_1k.mean())
-        ratios = [f"{m}: {float(g.s_per_1k.mean()) / base:.2f}x" for m, g in frame.groupby("method")
-                  if m not in ("policy_decorator", "base")]
-        if ratios:
-            text += "\nwall-clock per env step relative to policy_decorator: " + ", ".join(ratios) + "\n"
-    return text
+    return _markdown(pretty)
 
 
 def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str = "policy_decorator",
