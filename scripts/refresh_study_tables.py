@@ -9,9 +9,9 @@ tables that match none stay as they are. ``--runs-table`` also rewrites the tabl
 starts with ``| group | runs |``: per method and variant, the commit each run.json records and
 which base weights it ran (B2: a checkpoint in DIR/bases/, by its recorded sha256; B1: the
 earlier weights, from before run.json recorded the digest), and each seed's success at its first
-and last evaluation. ``--smoothness N`` also refreshes the
-table of `bench smoothness DIR --episodes N` (which rolls out the done runs not yet recorded whose
-checkpoints are on this machine, and reports every run's record).
+and last evaluation. ``--smoothness N`` also refreshes the table of `bench smoothness DIR
+--episodes N` (which rolls out the done runs not yet recorded whose checkpoints are on this
+machine, and reports every run's record).
 """
 
 from __future__ import annotations
