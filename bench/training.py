@@ -356,6 +356,14 @@ def _prepare(run_dir: Path, state: rundir.RunState, config: dict, defaults: dict
             info = {}
     if state.status in ("done", "damaged"):
         info.pop("summary", None)
+    stale = [name for name in (rundir.EVALS, rundir.TRAIN) if (run_dir / name).exists()]
+    if stale and not (run_dir / rundir.CHECKPOINT).exists():
+        # no checkpoint (git ignores them: a committed partial run arrives without one): the run
+        # starts over, and an earlier start's rows must not stand as its progress meanwhile
+        for name in stale:
+            (run_dir / name).unlink()
+        notes.append({"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "problems": [f"{', '.join(stale)} without a "
+                      "checkpoint"], "action": "started over"})
     return info, notes
 
 

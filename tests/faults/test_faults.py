@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -84,6 +85,23 @@ def test_a_failed_or_killed_write_of_a_run_loses_nothing_and_the_rerun_matches(o
         if path.exists() and name.endswith(".json"):
             json.loads(path.read_text())
     assert not list(out.glob(".*.tmp")) or fault.startswith("kill")  # only a killed writer leaves its temporary
+    again = _bench(*args, "--out", str(out))
+    assert again.returncode == 0, again.stderr[-1500:]
+    assert (out / "DONE").exists() and _numbers(out) == clean
+
+
+def test_a_partial_run_without_its_checkpoint_starts_over_without_its_first_starts_rows(online):
+    """A partial run committed to git comes without its checkpoint (git ignores them): the rerun
+    starts over, and the first start's rows do not stand as its progress while it does."""
+    root, args, clean, writes = online
+    out = root / "no_checkpoint"
+    assert _bench(*args, "--out", str(out), fault=f"kill:{writes // 2}").returncode == 137
+    assert (out / "train.csv").exists() and (out / "checkpoints").is_dir()
+    shutil.rmtree(out / "checkpoints")
+    # killed at its third write: config.json and run.json written, nothing of the new start's metrics yet
+    assert _bench(*args, "--out", str(out), fault="kill:3").returncode == 137
+    assert not (out / "train.csv").exists()
+    assert json.loads((out / "run.json").read_text())["repairs"][-1]["action"] == "started over"
     again = _bench(*args, "--out", str(out))
     assert again.returncode == 0, again.stderr[-1500:]
     assert (out / "DONE").exists() and _numbers(out) == clean
