@@ -484,10 +484,8 @@ def cmd_reproduce(args) -> int:
 def cmd_smoothness(args) -> int:
     from pathlib import Path
 
-    import pandas as pd
-
     from bench.smoothness import smoothness, summarise
-    from bench.tables import _markdown
+    from bench.tables import _markdown, json_records, ratio_text
 
     if args.episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {args.episodes}")
@@ -495,12 +493,11 @@ def cmd_smoothness(args) -> int:
                           progress=lambda m: print(m, file=sys.stderr, flush=True))
     frame = summarise(episodes)
     if args.json:
-        records = frame.astype(object).where(frame.notna(), None).to_dict(orient="records")  # NaN as null
-        _json_out.write(json.dumps(records, indent=2) + "\n")
+        _json_out.write(json.dumps(json_records(frame), indent=2) + "\n")
         return 0
     pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
                           jerk=frame.jerk.map("{:.4f}".format),
-                          jerk_vs_base=frame.jerk_vs_base.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x"))
+                          jerk_vs_base=ratio_text(frame.jerk_vs_base))
     print(_markdown(pretty), end="")
     return 0
 

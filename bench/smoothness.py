@@ -231,9 +231,8 @@ def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
     grouped = episodes.groupby(keys)
     frame = pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
                           "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean()})
-    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk.mean()
-    base_jerk = pd.Series([alone.get((t, b), float("nan")) for t, b in zip(episodes.task, episodes.base)],
-                          index=episodes.index)
-    known = episodes.assign(base_jerk=base_jerk)[base_jerk.notna()].groupby(keys)
+    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk.mean().rename("base_jerk")
+    paired = episodes.merge(alone, left_on=["task", "base"], right_index=True)  # episodes whose base was rolled out
+    known = paired.groupby(keys)
     frame["jerk_vs_base"] = known.jerk.mean() / known.base_jerk.mean()  # NaN for groups with no base rolled out
     return frame.reset_index()

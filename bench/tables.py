@@ -75,6 +75,16 @@ def final_label(frame: pd.DataFrame) -> str:
     return "base -> final" if last == 1 else f"base -> mean of last {last}"
 
 
+def json_records(frame: pd.DataFrame) -> list[dict]:
+    """The frame's rows for ``json.dumps``, NaN as null (JSON has no NaN)."""
+    return frame.astype(object).where(frame.notna(), None).to_dict(orient="records")
+
+
+def ratio_text(ratios: pd.Series) -> pd.Series:
+    """Ratios as "1.17x", blank where NaN (no reference to divide by)."""
+    return ratios.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x")
+
+
 def _markdown(pretty: pd.DataFrame) -> str:
     header = "| " + " | ".join(pretty.columns) + " |"
     sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
@@ -191,13 +201,13 @@ def timing(root, warn=print) -> pd.DataFrame:
 
 def render_timing(frame: pd.DataFrame, fmt: str) -> str:
     if fmt == "json":
-        return json.dumps(frame.astype(object).where(frame.notna(), None).to_dict(orient="records"), indent=2)
+        return json.dumps(json_records(frame), indent=2)
     if fmt == "csv":
         return frame.to_csv(index=False)
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant, "n": frame.seeds,
         "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
-        "x policy_decorator": frame.vs_policy_decorator.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x"),
+        "x policy_decorator": ratio_text(frame.vs_policy_decorator),
         "collect": frame.collect_per_1k.map("{:.1f}".format), "update": frame.update_per_1k.map("{:.1f}".format),
         "eval": frame.eval_per_1k.map("{:.1f}".format), "loop env-steps/s": frame.loop_sps.map("{:.0f}".format),
         "stopped, left out": [f"{s:,.0f} s in {r}/{n}" if r else "" for s, r, n in
