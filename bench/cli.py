@@ -353,7 +353,9 @@ def cmd_status(args) -> int:
     counts = runs.status.value_counts().to_dict()
     damaged = runs[runs.status == "damaged"]
     if args.json:
-        _emit_json({"counts": counts, "runs": runs.to_dict(orient="records")})
+        from bench.tables import json_records
+
+        _emit_json({"counts": counts, "runs": json_records(runs)})
         return 0
     for sweep, part in runs.groupby("sweep", sort=False):  # a root of several sweeps: a section each
         if len(found) > 1:

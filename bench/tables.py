@@ -60,7 +60,7 @@ def curves(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.
 def render_curves(frame: pd.DataFrame, fmt: str) -> str:
     if fmt in ("json", "csv"):
         frame = frame.rename(columns=str)
-        return json.dumps(frame.to_dict(orient="records"), indent=2) if fmt == "json" else frame.to_csv(index=False)
+        return json.dumps(json_records(frame), indent=2) if fmt == "json" else frame.to_csv(index=False)
     steps = [c for c in frame.columns if c not in ("task", "method", "variant", "seeds")]
     pretty = frame[["task", "method", "variant", "seeds"]].rename(columns={"seeds": "n"})
     in_k = all(int(step) % 1000 == 0 for step in steps)
@@ -94,7 +94,7 @@ def _markdown(pretty: pd.DataFrame) -> str:
 
 def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     if fmt == "json":
-        return json.dumps(frame.to_dict(orient="records"), indent=2)
+        return json.dumps(json_records(frame), indent=2)
     if fmt == "csv":
         return frame.to_csv(index=False)
     reach = f"steps_to_{threshold:g}"
@@ -269,7 +269,7 @@ def _median(values: list[float]) -> float | None:
 
 def render_intervals(frame: pd.DataFrame, fmt: str) -> str:
     if fmt == "json":
-        return json.dumps(frame.to_dict(orient="records"), indent=2)
+        return json.dumps(json_records(frame), indent=2)
     if fmt == "csv":
         return frame.to_csv(index=False)
     ref, threshold = frame.attrs.get("reference"), frame.attrs.get("threshold", 0.8)

@@ -70,6 +70,15 @@ def test_a_run_json_that_is_not_json_is_damaged_not_done(tmp_path):
     assert runs.task[0] == DOOR and runs.seed[0] == 0  # identity from the layout
     out = subprocess.run([sys.executable, "-m", "bench.cli", "status", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 0 and "damaged: " in out.stdout and "rerun the sweep" in out.stdout
+    fake_run(tmp_path, 2, GOOD)
+    started = rundir.run_path(tmp_path, DOOR, "policy_decorator", "mlp", 1)  # no evaluation yet: no last step
+    rundir.write_json(started / rundir.INFO, {"task": DOOR, "method": "policy_decorator", "seed": 1,
+                                              "status": "failed"})
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "status", str(tmp_path), "--json"],
+                         capture_output=True, text=True)
+    status = json.loads(out.stdout, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))  # NaN is null
+    assert status["counts"] == {"damaged": 1, "failed": 1, "done": 1}
+    assert [r["last_step"] for r in sorted(status["runs"], key=lambda r: r["seed"])] == [None, None, 200]
 
 
 def test_writes_are_whole_files(tmp_path):

@@ -111,6 +111,12 @@ def test_local_pool_never_runs_more_than_its_bound(tmp_path, monkeypatch):
     assert all(o.seconds == 0 for o in again) and time.time() - start < 1.0
 
 
+def _strict_json(text: str):
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON")
+    return json.loads(text, parse_constant=refuse)
+
+
 def _synthetic(root: Path, methods=("policy_decorator", "residual_rl"), seeds=3, steps=(0, 100, 200, 300)):
     curves = {}
     for t, task in enumerate(["adroit/Door", "maniskill/StackCube"]):
@@ -137,7 +143,8 @@ def test_tables_contain_the_known_numbers(tmp_path):
     md = render(frame, "markdown")
     assert "0.40 -> 0.81 ± 0.01" in md and md.count("\n") == 2 + len(frame)
     assert "\\pm" in render(frame, "latex")
-    assert json.loads(render(frame, "json"))[0]["seeds"] == 3
+    assert _strict_json(render(frame, "json"))[0]["seeds"] == 3
+    assert {row["method"]: row["steps_to_0.8"] for row in _strict_json(render(frame, "json"))}["policy_decorator"] is None
     assert render(frame, "csv").splitlines()[0].startswith("task,method,variant,seeds")
 
 
@@ -162,7 +169,7 @@ def test_curve_table_is_the_seed_mean_at_every_evaluation(tmp_path):
     md = render_curves(frame, "markdown")
     assert md.splitlines()[0] == "| task | method | variant | n | 0 | 100 | 200 | 300 |"
     assert f"| 3 | 0.40 | 0.50 | 0.60 | {expected[-1]:.2f} |" in md and md.count("\n") == 2 + len(frame)
-    assert json.loads(render_curves(frame, "json"))[0]["300"] == pytest.approx(0.71)
+    assert _strict_json(render_curves(frame, "json"))[0]["300"] == pytest.approx(0.71)
 
 
 def test_loader_truncates_uneven_grids_and_says_so(tmp_path):
@@ -585,6 +592,9 @@ def test_the_intervals_table_ranks_iqm_with_cis_improvement_and_sample_efficienc
     md = render_intervals(frame, "markdown")
     assert "P(policy_decorator > it) [95% CI]" in md and "0.00 [0.00, 0.00]" in md and "never (0/6)" in md
     assert md.splitlines()[2].startswith("| 1 | residual_rl | 6 |")
+    reference = _strict_json(render_intervals(frame, "json"))[1]  # NaN (none) is null, as JSON has no NaN
+    assert reference["algorithm"] == "policy_decorator" and reference["p_improvement"] is None
+    assert reference["steps_to_0.8"] is None
 
 
 def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_repeats_no_colour(tmp_path):
