@@ -266,10 +266,9 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
     return fig
 
 
-def _intervals_figure(final: dict, names: list[str], colors: dict, title: str, reps: int, cache_dir: Path):
+def _intervals_figure(est: dict, names: list[str], colors: dict, title: str):
     from rliable import plot_utils
 
-    est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
     fig, _ = plot_utils.plot_interval_estimates(est["point"], est["ci"], metric_names=["IQM", "Mean", "Median",
                                                 "Optimality gap"], algorithms=names, colors=colors,
                                                 xlabel="final success rate", subfigure_width=3.2,
@@ -301,20 +300,30 @@ def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
     label_of = {(m if per_method[m] == 1 else f"{m}/{v}"): label for m, v, label in algos}
     rank = {label: i for i, (_, _, label) in enumerate(algos)}
     order = sorted(final, key=lambda n: (n.split("/")[0] != reference_method, rank[label_of[n]]))
-    reference = next((label_of[n] for n in order if n.split("/")[0] == reference_method), None)
-    final = {label_of[n]: final[n] for n in order}
-    full = {label_of[n]: full[n] for n in order}
-    names = list(final)
+    reference = next((n for n in order if n.split("/")[0] == reference_method), None)
+    final = {n: final[n] for n in order}  # bootstrapped under score_arrays' names, as `bench table
+    full = {n: full[n] for n in order}  # --intervals` does (each name seeds its draws): the same CIs
+
+    def labelled(estimates: dict) -> dict:
+        """The estimates keyed by the curves' labels ("a,b" pairs label both)."""
+        def label(key: str) -> str:
+            return ",".join(label_of[n] for n in key.split(","))
+        return {part: {label(k): v for k, v in values.items()} if isinstance(values, dict) else values
+                for part, values in estimates.items()}
+
+    names = [label_of[n] for n in order]
     colors = {n: palette[n] for n in names}
-    figures = [("aggregate", _intervals_figure(final, names, colors, _tasks(len(tasks)), reps, cache_dir))]
+    est = labelled(aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir))
+    figures = [("aggregate", _intervals_figure(est, names, colors, _tasks(len(tasks))))]
     suites = sorted({t.split("/")[0] for t in tasks})
     for suite in suites if len(suites) > 1 else []:  # per benchmark suite too, as the paper reports
         columns = [i for i, t in enumerate(tasks) if t.startswith(suite + "/")]
         per_suite = {n: scores[:, columns] for n, scores in final.items()}
-        figures.append((f"aggregate_{suite}", _intervals_figure(per_suite, names, colors,
-                                                                f"{suite}, {_tasks(len(columns))}", reps, cache_dir)))
+        est = labelled(aggregate.interval_estimates(per_suite, reps=reps, cache_dir=cache_dir))
+        figures.append((f"aggregate_{suite}", _intervals_figure(est, names, colors,
+                                                                f"{suite}, {_tasks(len(columns))}")))
 
-    curve = aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir)
+    curve = labelled(aggregate.iqm_curve(full, reps=reps, cache_dir=cache_dir))
     fig, ax = plt.subplots(figsize=(5, 3.5))
     plot_utils.plot_sample_efficiency_curve(np.asarray(steps, dtype=float), curve["point"], curve["ci"],
                                             algorithms=names, colors=colors, xlabel="env steps",
@@ -324,7 +333,7 @@ def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
     _legend_beside(ax, names, colors)
     figures.append(("iqm_curve", fig))
 
-    prof = aggregate.performance_profile(final, reps=reps, cache_dir=cache_dir)
+    prof = labelled(aggregate.performance_profile(final, reps=reps, cache_dir=cache_dir))
     fig, ax = plt.subplots(figsize=(5, 3.5))
     plot_utils.plot_performance_profiles(prof["profiles"], prof["taus"], performance_profile_cis=prof["ci"],
                                          colors=colors, xlabel=r"final success rate $\tau$", ax=ax,
@@ -333,7 +342,7 @@ def build_aggregates(curves: pd.DataFrame, cache_dir: Path, reps: int = 2_000,
     figures.append(("profile", fig))
 
     if reference is not None and len(names) > 1:
-        poi = aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir)
+        poi = labelled(aggregate.probability_of_improvement(final, reference, reps=reps, cache_dir=cache_dir))
         pairs = list(poi["point"])
         ax = plot_utils.plot_probability_of_improvement(poi["point"], poi["ci"], pair_separator=",",
                                                         colors=[colors[pair.split(",")[1]] for pair in pairs],

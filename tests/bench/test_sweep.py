@@ -626,12 +626,13 @@ def test_the_rliable_figures_use_the_curve_figures_labels_colours_and_a_legend_b
     from matplotlib.colors import to_rgba
 
     from bench.plots import build_aggregates, build_curves
+    from bench.tables import intervals
 
     steps = np.array([0, 50_000, 100_000])
-    for method, variant, end in [("policy_decorator", "mlp", 0.9), ("base", "mlp", 0.6), ("rlpd", "mlp-modified", 0.7)]:
-        for seed in range(3):
+    for method, variant, end in [("policy_decorator", "mlp", 0.9), ("base", "mlp", 0.6), ("rlpd", "mlp-modified", 0.88)]:
+        for seed in range(8):
             write_run(tmp_path / "adroit/Pen" / method / variant / f"seed={seed}", "adroit/Pen", method, seed,
-                      np.array([0.6, 0.5, end - 0.05 * seed]), steps)
+                      np.array([0.6, 0.5, end - 0.03 * seed]), steps)
     curves = align(load_results(tmp_path), warn=lambda *a, **k: None)
     ax = build_curves(curves).axes[0]
     colour_of = {line.get_label(): to_rgba(line.get_color()) for line in ax.get_lines()}
@@ -649,7 +650,11 @@ def test_the_rliable_figures_use_the_curve_figures_labels_colours_and_a_legend_b
     assert "100k" in ticks and "100000" not in ticks  # short numbers: six-digit steps ran into each other
     improvement, names = figures["improvement"].axes
     rows = [t.get_text() for t in names.get_yticklabels()]
-    assert rows == ["base  1.00 [1.00, 1.00]", "rlpd (mlp-modified)  1.00 [1.00, 1.00]"]  # three seeds beat both
+    table = intervals(load_results(tmp_path), reps=200, cache_dir=tmp_path / "cache").set_index("algorithm")
+    rlpd = table.loc["rlpd"]  # overlaps policy_decorator's seeds: an interval the draws decide
+    assert rows == ["base  1.00 [1.00, 1.00]",  # every seed beats the base's
+                    f"rlpd (mlp-modified)  {rlpd.p_improvement:.2f} [{rlpd.p_low:.2f}, {rlpd.p_high:.2f}]"]
+    assert rlpd.p_low < rlpd.p_improvement < rlpd.p_high  # and the figure shows the table's numbers
     bars = [to_rgba(patch.get_facecolor(), 1.0) for patch in improvement.patches]
     assert bars == [colour_of["base"], colour_of["rlpd (mlp-modified)"]]  # each row in its baseline's colour
 
