@@ -455,9 +455,9 @@ def write_sweep(out: Path, argv: list[str], skipped: list, runs: list[dict]) -> 
             earlier = read_sweep(out)["runs"]
         except Damaged:
             earlier = []  # rebuilt from this sweep; the runs themselves are untouched
-        new_keys = {_key(r) for r in runs}
-        merged = [r for r in earlier if _key(r) not in new_keys] + runs
-        write_json(Path(out) / SWEEP, {"argv": argv, "skipped": skipped, "runs": merged})
+        merged = {_key(r): r for r in earlier}
+        merged.update((_key(r), r) for r in runs)  # a run asked for again keeps its place: stable diffs
+        write_json(Path(out) / SWEEP, {"argv": argv, "skipped": skipped, "runs": list(merged.values())})
 
 
 def _key(run: dict) -> tuple:

@@ -220,3 +220,14 @@ def test_sweeps_started_side_by_side_into_one_out_keep_each_others_runs(tmp_path
     for thread in threads:
         thread.join()
     assert sorted(r["method"] for r in real_read(tmp_path)["runs"]) == ["a", "b", "c"]
+
+
+def test_a_run_asked_for_again_keeps_its_place_in_sweep_json(tmp_path):
+    def run(method, seed, args=()):
+        return {"task": "adroit/Pen", "method": method, "variant": "mlp", "seed": seed, "args": list(args)}
+
+    rundir.write_sweep(tmp_path, ["first"], [], [run("a", 0), run("b", 0), run("a", 1)])
+    rundir.write_sweep(tmp_path, ["second"], [], [run("b", 0, ["--steps", "2"]), run("b", 1)])
+    manifest = rundir.read_sweep(tmp_path)
+    assert [(r["method"], r["seed"]) for r in manifest["runs"]] == [("a", 0), ("b", 0), ("a", 1), ("b", 1)]
+    assert manifest["runs"][1]["args"] == ["--steps", "2"] and manifest["argv"] == ["second"]
