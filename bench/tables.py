@@ -59,8 +59,7 @@ def curves(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.
 
 def render_curves(frame: pd.DataFrame, fmt: str) -> str:
     if fmt in ("json", "csv"):
-        frame = frame.rename(columns=str)
-        return json.dumps(json_records(frame), indent=2) if fmt == "json" else frame.to_csv(index=False)
+        return machine_readable(frame.rename(columns=str), fmt)
     steps = [c for c in frame.columns if c not in ("task", "method", "variant", "seeds")]
     pretty = frame[["task", "method", "variant", "seeds"]].rename(columns={"seeds": "n"})
     in_k = all(int(step) % 1000 == 0 for step in steps)
@@ -80,6 +79,11 @@ def json_records(frame: pd.DataFrame) -> list[dict]:
     return frame.astype(object).where(frame.notna(), None).to_dict(orient="records")
 
 
+def machine_readable(frame: pd.DataFrame, fmt: str) -> str:
+    """The frame as JSON records (NaN as null) or CSV, for scripts."""
+    return json.dumps(json_records(frame), indent=2) if fmt == "json" else frame.to_csv(index=False)
+
+
 def ratio_text(ratios: pd.Series) -> pd.Series:
     """Ratios as "1.17x", blank where NaN (no reference to divide by)."""
     return ratios.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x")
@@ -93,10 +97,8 @@ def _markdown(pretty: pd.DataFrame) -> str:
 
 
 def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
-    if fmt == "json":
-        return json.dumps(json_records(frame), indent=2)
-    if fmt == "csv":
-        return frame.to_csv(index=False)
+    if fmt in ("json", "csv"):
+        return machine_readable(frame, fmt)
     reach = f"steps_to_{threshold:g}"
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant,
@@ -200,10 +202,8 @@ def timing(root, warn=print) -> pd.DataFrame:
 
 
 def render_timing(frame: pd.DataFrame, fmt: str) -> str:
-    if fmt == "json":
-        return json.dumps(json_records(frame), indent=2)
-    if fmt == "csv":
-        return frame.to_csv(index=False)
+    if fmt in ("json", "csv"):
+        return machine_readable(frame, fmt)
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant, "n": frame.seeds,
         "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
@@ -268,10 +268,8 @@ def _median(values: list[float]) -> float | None:
 
 
 def render_intervals(frame: pd.DataFrame, fmt: str) -> str:
-    if fmt == "json":
-        return json.dumps(json_records(frame), indent=2)
-    if fmt == "csv":
-        return frame.to_csv(index=False)
+    if fmt in ("json", "csv"):
+        return machine_readable(frame, fmt)
     ref, threshold = frame.attrs.get("reference"), frame.attrs.get("threshold", 0.8)
     n = frame.runs * frame.tasks
 
