@@ -498,8 +498,8 @@ def cmd_smoothness(args) -> int:
         _json_out.write(json.dumps(json_records(frame), indent=2) + "\n")
         return 0
     pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
-                          jerk=frame.jerk.map("{:.4f}".format),
-                          jerk_vs_base=ratio_text(frame.jerk_vs_base))
+                          jerk=frame.jerk.map("{:.4f}".format), median_jerk=frame.median_jerk.map("{:.4f}".format),
+                          jerk_vs_base=ratio_text(frame.jerk_vs_base), median_vs_base=ratio_text(frame.median_vs_base))
     print(_markdown(pretty), end="")
     return 0
 

@@ -226,13 +226,19 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
 def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per task and policy: runs, episodes, success, the mean first difference and jerk, and
     ``jerk_vs_base``: that jerk over the mean jerk of the bases its runs refined (each base
-    rolled out alone; NaN where none was), the paper's smoothness claim as one ratio."""
+    rolled out alone; NaN where none was), the paper's smoothness claim as one ratio. Jerk is
+    heavy-tailed (a few violent episodes carry a mean), so ``median_jerk`` and ``median_vs_base``
+    (the same ratio of medians) show the typical episode."""
     keys = ["task", "policy"]
     grouped = episodes.groupby(keys)
     frame = pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
-                          "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean()})
-    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk.mean().rename("base_jerk")
-    paired = episodes.merge(alone, left_on=["task", "base"], right_index=True)  # episodes whose base was rolled out
-    known = paired.groupby(keys)
-    frame["jerk_vs_base"] = known.jerk.mean() / known.base_jerk.mean()  # NaN for groups with no base rolled out
+                          "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean(),
+                          "median_jerk": grouped.jerk.median()})
+    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk
+    bases = pd.DataFrame({"base_jerk": alone.mean(), "base_median": alone.median()})
+    paired = episodes.merge(bases, left_on=["task", "base"], right_index=True)  # episodes whose base was rolled out
+    known = paired.groupby(keys)  # groups with no base rolled out get NaN below
+    frame["jerk_vs_base"] = known.jerk.mean() / known.base_jerk.mean()
+    # each paired episode weighs its own base's median, as the mean ratio weighs its base's mean
+    frame["median_vs_base"] = known.jerk.median() / known.base_median.mean()
     return frame.reset_index()

@@ -33,14 +33,22 @@ def test_jerk_vs_base_divides_by_the_bases_each_groups_runs_refined():
 
     episodes = pd.DataFrame(rows("base (a)", "base (a)", 0, [1.0, 3.0]) + rows("base (b)", "base (b)", 5, [4.0])
                             + rows("m/mlp", "base (a)", 0, [4.0, 4.0]) + rows("m/mlp", "base (b)", 5, [10.0])
-                            + rows("n/mlp", "base (c)", 1, [1.0]) + rows("sac/mlp", None, 2, [5.0]))
+                            + rows("n/mlp", "base (c)", 1, [1.0]) + rows("sac/mlp", None, 2, [5.0])
+                            + rows("v/mlp", "base (a)", 3, [2.0, 2.0, 80.0]))
     frame = summarise(episodes).set_index("policy")
     assert frame.loc["base (a)", "jerk_vs_base"] == frame.loc["base (b)", "jerk_vs_base"] == 1.0
     # m's episodes: jerk mean 6, against its episodes' bases 2, 2 and 4 (mean 8/3)
     assert frame.loc["m/mlp", "jerk_vs_base"] == pytest.approx(6 / (8 / 3))
     assert frame.loc["m/mlp", "runs"] == 2 and frame.loc["m/mlp", "episodes"] == 3
+    # the typical episode: m's median jerk 4 against its episodes' bases' medians 2, 2 and 4
+    assert frame.loc["m/mlp", "median_jerk"] == 4.0 and frame.loc["base (a)", "median_jerk"] == 2.0
+    assert frame.loc["m/mlp", "median_vs_base"] == pytest.approx(4 / (8 / 3))
+    # one violent episode carries the mean, not the median
+    assert frame.loc["v/mlp", "jerk_vs_base"] == pytest.approx((2 + 2 + 80) / 3 / 2)
+    assert frame.loc["v/mlp", "median_vs_base"] == 1.0
     assert np.isnan(frame.loc["n/mlp", "jerk_vs_base"])  # its base was never rolled out
     assert np.isnan(frame.loc["sac/mlp", "jerk_vs_base"])  # no base at all
+    assert np.isnan(frame.loc["n/mlp", "median_vs_base"]) and np.isnan(frame.loc["sac/mlp", "median_vs_base"])
 
 
 def test_a_stored_run_and_its_base_are_rolled_out_without_touching_the_run(tmp_path):
