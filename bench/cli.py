@@ -242,12 +242,12 @@ def cmd_run(args) -> int:
 
     from bench import rundir
     from bench.executors import LocalPool, SlurmOptions, submit_slurm
-    from bench.sweep import expand
+    from bench.sweep import expand, parse_seeds
 
     demos = _task_paths(args.demos, "--demos", default="*")
     if args.obs_mode != "state":
         args.set = [*args.set, f"obs_mode={args.obs_mode}"]
-    specs, skipped = expand(args.methods, args.tasks, args.seeds, base=args.base, profile=args.profile,
+    specs, skipped = expand(args.methods, args.tasks, parse_seeds(args.seeds), base=args.base, profile=args.profile,
                             ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
                             plugins=args.plugin, variant=args.variant)
     out = Path(args.out)
@@ -599,7 +599,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="a sweep: methods x tasks x seeds (x an ablation grid)")
     p.add_argument("--methods", required=True, help="all, or comma-separated method names")
     p.add_argument("--tasks", required=True, help="all, a suite (maniskill, adroit) or comma-separated task ids")
-    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
+    p.add_argument("--seeds", default="10", help="N: seeds 0..N-1 (default 10); A-B: seeds A..B; or a list, 0,3,5-9")
     p.add_argument("--base", default="bet", choices=base_archs, help="base architecture for methods that use one (default bet)")
     p.add_argument("--profile", default="quick", choices=profiles)
     p.add_argument("--ablation", default=None, help="an ablation family a method declares: " + ", ".join(

@@ -8,6 +8,7 @@ every run of a sweep has its own directory and a repeated sweep finds its runs a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,7 +77,29 @@ def declaring(family: str) -> list[str]:
     return families[family]
 
 
-def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str = "quick",
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``--seeds``: ``N`` is seeds 0..N-1; ``A-B`` is seeds A..B (``7-7``: seed 7 alone); a comma
+    list names seeds and ranges (``0,3,5-9``). A study can so add seeds 10-19, or split its seeds
+    between machines or queues, without naming the seeds it has."""
+    text = text.strip()
+    if text.isdigit():
+        count = int(text)
+        if count < 1:
+            raise BenchError(f"--seeds must be >= 1, got {text}")
+        return tuple(range(count))
+    seeds = []
+    for item in text.split(","):
+        first, dash, last = (part.strip() for part in item.partition("-"))
+        if not first.isdigit() or (dash and not last.isdigit()) or (not dash and last):
+            raise BenchError(f"--seeds {text!r}: expected N (seeds 0..N-1), A-B or a list such as 0,3,5-9")
+        low, high = int(first), int(last) if dash else int(first)
+        if high < low:
+            raise BenchError(f"--seeds {text!r}: the range {item.strip()} runs backwards")
+        seeds += [seed for seed in range(low, high + 1) if seed not in seeds]
+    return tuple(seeds)
+
+
+def expand(methods: str, tasks: str, seeds: int | Sequence[int], base: str = "bet", profile: str = "quick",
            ablation: str | None = None, overrides: list[str] | None = None, steps: int | None = None,
            demos: dict[str, str] | None = None, plugins: list[str] | None = None,
            variant: str | None = None) -> tuple[list[RunSpec], list[tuple[str, str]]]:
@@ -93,8 +116,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
 
     for path in plugins or []:
         load_plugin(path)
-    if seeds < 1:
-        raise BenchError(f"--seeds must be >= 1, got {seeds}")
+    seeds = parse_seeds(str(seeds)) if isinstance(seeds, int) else tuple(seeds)
     if variant is not None and (not variant or "/" in variant or variant.startswith(".")):
         raise BenchError(f"--variant must be a non-empty name without '/', got {variant!r}")
     if methods == "all":
@@ -130,7 +152,7 @@ def expand(methods: str, tasks: str, seeds: int, base: str = "bet", profile: str
             points = ablation_points(name, ablation) if ablation else [("", ())]
             for suffix, extra in points:
                 name_of_variant = "-".join(p for p in (run_base or "nobase", variant, suffix) if p)
-                for seed in range(seeds):
+                for seed in seeds:
                     specs.append(RunSpec(task=spec.id, method=name, seed=seed, base=run_base, profile=profile,
                                          variant=name_of_variant, overrides=(*shared, *per_method.get(name, ()), *extra),
                                          steps=steps,

@@ -48,6 +48,8 @@ def test_bad_arguments_are_one_line_exit_2():
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "invalid int" in out.stderr
     out = run_cli("list", "methodz")
     assert out.returncode == 2 and out.stderr.count("\n") == 1
+    out = run_cli("run", "--methods", "sac", "--tasks", "adroit/Door", "--seeds", "9-5")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "runs backwards" in out.stderr
 
 
 def test_missing_assets_do_not_prompt():

@@ -36,6 +36,19 @@ def test_expansion_is_the_cross_product_with_deterministic_seeds():
     assert again == specs
 
 
+def test_seed_ranges_and_lists_name_the_same_runs_as_the_count():
+    from bench.sweep import parse_seeds
+
+    assert parse_seeds("3") == (0, 1, 2) and parse_seeds("5-7") == (5, 6, 7) and parse_seeds("7-7") == (7,)
+    assert parse_seeds("0, 3,5-6,3") == (0, 3, 5, 6)  # a repeat is one run
+    ten, _ = expand("policy_decorator", "adroit/Door", 10)
+    later, _ = expand("policy_decorator", "adroit/Door", parse_seeds("5-9"))
+    assert [s.seed for s in later] == [5, 6, 7, 8, 9] and later == ten[5:]  # a split sweep's runs are the same runs
+    for bad, says in (("0", ">= 1"), ("9-5", "backwards"), ("5-", "A-B"), ("two", "A-B"), ("1,,2", "A-B")):
+        with pytest.raises(BenchError, match=says):
+            parse_seeds(bad)
+
+
 def test_all_tasks_lists_unavailable_ones_as_skipped():
     specs, skipped = expand("sac", "all", 1)
     skipped_ids = {t for t, _ in skipped}
