@@ -4,7 +4,9 @@
 # start it first in a session for a seed to finish in it), beside `bash queue.sh ft` (the
 # fine-tuning methods on the modified base, FISH on the plain one) or `bash queue.sh plain`
 # (Policy Decorator, Residual RL, JSRL on the plain base). Each `bench run` adds one seed per
-# method and skips finished runs, so a stopped queue restarts where it was.
+# method and skips finished runs, so a stopped queue restarts where it was. `bash queue.sh calql 6-6`
+# runs those Cal-QL seeds alone (a seed range needs CODE at 85871b6 or later), so that two Cal-QL
+# queues can share the cores: `calql 6-6` beside `calql 7-7`.
 # CODE: a clean checkout of the commit to run (`git worktree add --detach DIR main`); `python -m`
 # runs the code of the directory it starts in, whatever PYTHONPATH says.
 set -uo pipefail
@@ -34,7 +36,8 @@ modified() {
 case "${1:-}" in
   plain) for n in $(seq 6 10); do plain policy_decorator "$n"; done
          for n in $(seq 5 10); do plain residual_rl,jsrl "$n"; done ;;
-  calql) for n in $(seq 2 10); do modified calql "$n"; done ;;
+  calql) if [ -n "${2:-}" ]; then modified calql "$2"  # seeds A-B alone: two Cal-QL queues side by side
+         else for n in $(seq 2 10); do modified calql "$n"; done; fi ;;
   ft) for n in $(seq 2 10); do modified sac_finetune,rlpd,rot "$n"; plain fish "$n"; done ;;
-  *) echo "usage: queue.sh calql|ft|plain" >&2; exit 2 ;;
+  *) echo "usage: queue.sh calql [SEEDS]|ft|plain" >&2; exit 2 ;;
 esac
