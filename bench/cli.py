@@ -487,7 +487,7 @@ def cmd_smoothness(args) -> int:
     from pathlib import Path
 
     from bench.smoothness import smoothness, summarise
-    from bench.tables import _markdown, json_records, ratio_text
+    from bench.tables import json_records, markdown, ratio_text
 
     if args.episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {args.episodes}")
@@ -500,7 +500,7 @@ def cmd_smoothness(args) -> int:
     pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
                           jerk=frame.jerk.map("{:.4f}".format), median_jerk=frame.median_jerk.map("{:.4f}".format),
                           jerk_vs_base=ratio_text(frame.jerk_vs_base), median_vs_base=ratio_text(frame.median_vs_base))
-    print(_markdown(pretty), end="")
+    print(markdown(pretty), end="")
     return 0
 
 

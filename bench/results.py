@@ -88,7 +88,7 @@ def config_hash(stored: dict) -> str | None:
     return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:6]
 
 
-def _scan(root: str | Path) -> list[tuple[dict, list[dict]]]:
+def scan_runs(root: str | Path) -> list[tuple[dict, list[dict]]]:
     """(run row, its checked evaluation rows) for every run directory under ``root`` and every
     run its sweep manifest names that has not started yet. A damaged run has status
     ``damaged``, its problems as the error, and no evaluations."""
@@ -161,7 +161,7 @@ def _identity_from_path(root: Path, run_dir: Path) -> tuple:
 
 def run_table(root: str | Path) -> pd.DataFrame:
     """One row per run: identity, status, error, evaluations so far, last evaluated step."""
-    return pd.DataFrame([row for row, _ in _scan(root)], columns=RUN_COLUMNS)
+    return pd.DataFrame([row for row, _ in scan_runs(root)], columns=RUN_COLUMNS)
 
 
 def load_results(root: str | Path, include_unfinished: bool = True, warn=print) -> pd.DataFrame:
@@ -169,7 +169,7 @@ def load_results(root: str | Path, include_unfinished: bool = True, warn=print) 
     each named with its reason (``bench status`` lists them; rerunning the sweep repairs them)."""
     from methods.method import all_eval_metrics
 
-    runs = _scan(root)
+    runs = scan_runs(root)
     if not runs:
         raise BenchError(f"no runs under {root} (expected run directories with run.json)")
     keep = set(METRICS) | set(all_eval_metrics())

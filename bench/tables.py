@@ -66,7 +66,7 @@ def render_curves(frame: pd.DataFrame, fmt: str) -> str:
     for step in steps:
         label = f"{int(step) // 1000}k" if in_k and step else str(step)
         pretty[label] = frame[step].map(lambda v: "" if v != v else f"{v:.2f}")
-    return _markdown(pretty) if fmt == "markdown" else pretty.to_latex(index=False, escape=True)
+    return markdown(pretty) if fmt == "markdown" else pretty.to_latex(index=False, escape=True)
 
 
 def final_label(frame: pd.DataFrame) -> str:
@@ -89,7 +89,8 @@ def ratio_text(ratios: pd.Series) -> pd.Series:
     return ratios.map(lambda r: "" if pd.isna(r) else f"{r:.2f}x")
 
 
-def _markdown(pretty: pd.DataFrame) -> str:
+def markdown(pretty: pd.DataFrame) -> str:
+    """A frame of display strings as a GitHub markdown table (what study READMEs paste)."""
     header = "| " + " | ".join(pretty.columns) + " |"
     sep = "|" + "|".join("---" for _ in pretty.columns) + "|"
     lines = ["| " + " | ".join(str(v) for v in row) + " |" for row in pretty.itertuples(index=False)]
@@ -109,7 +110,7 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     })
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
-    return _markdown(pretty)
+    return markdown(pretty)
 
 
 # A log window in which a part of the loop took this many times its usual time, and a minute
@@ -164,10 +165,10 @@ def timing(root, warn=print) -> pd.DataFrame:
     base), updating and evaluating, and the env-steps/s of the training loop; with the CPU model
     the runs recorded. Runs that shared a machine with others are timed as they ran; the time a
     run spent stopped (``paused_seconds``) is left out, and the table says how much."""
-    from bench.results import _scan
+    from bench.results import scan_runs
 
     rows = []
-    for run, _ in _scan(root):
+    for run, _ in scan_runs(root):
         if run["status"] != "done":
             continue
         info = rundir.read_json(Path(run["run_dir"]) / rundir.INFO)
@@ -216,7 +217,7 @@ def render_timing(frame: pd.DataFrame, fmt: str) -> str:
     })
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True).replace("±", r"$\pm$")
-    return _markdown(pretty)
+    return markdown(pretty)
 
 
 def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str = "policy_decorator",
@@ -290,4 +291,4 @@ def render_intervals(frame: pd.DataFrame, fmt: str) -> str:
     })
     if fmt == "latex":
         return pretty.to_latex(index=False, escape=True)
-    return _markdown(pretty)
+    return markdown(pretty)

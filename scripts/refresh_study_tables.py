@@ -24,7 +24,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from bench import rundir
-from bench.results import _scan
+from bench.results import scan_runs
 
 VARIANTS = ([], ["--intervals"], ["--curves"], ["--timing"])
 
@@ -76,7 +76,7 @@ def runs_table(study: Path) -> list[str]:
     pinned = {hashlib.sha256(p.read_bytes()).hexdigest() for p in (study / "bases").glob("*.pt")}
     groups: dict[tuple[str, str], dict[tuple[str, str], list[int]]] = defaultdict(lambda: defaultdict(list))
     success: dict[tuple[str, str], dict[int, str]] = defaultdict(dict)
-    for run, evals in _scan(study):  # the runs `bench table --done` counts
+    for run, evals in scan_runs(study):  # the runs `bench table --done` counts
         if run["status"] != "done":
             continue
         info = rundir.read_json(Path(run["run_dir"]) / rundir.INFO)
