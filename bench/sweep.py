@@ -116,7 +116,10 @@ def expand(methods: str, tasks: str, seeds: int | Sequence[int], base: str = "be
 
     for path in plugins or []:
         load_plugin(path)
-    seeds = parse_seeds(str(seeds)) if isinstance(seeds, int) else tuple(seeds)
+    if isinstance(seeds, int):  # a count, as --seeds N
+        if seeds < 1:
+            raise BenchError(f"--seeds must be >= 1, got {seeds}")
+        seeds = range(seeds)
     if variant is not None and (not variant or "/" in variant or variant.startswith(".")):
         raise BenchError(f"--variant must be a non-empty name without '/', got {variant!r}")
     if methods == "all":
