@@ -487,7 +487,7 @@ def cmd_smoothness(args) -> int:
     from pathlib import Path
 
     from bench.smoothness import smoothness, summarise
-    from bench.tables import json_records, markdown, ratio_text
+    from bench.tables import machine_readable, markdown, ratio_text
 
     if args.episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {args.episodes}")
@@ -495,7 +495,7 @@ def cmd_smoothness(args) -> int:
                           progress=lambda m: print(m, file=sys.stderr, flush=True))
     frame = summarise(episodes)
     if args.json:
-        _json_out.write(json.dumps(json_records(frame), indent=2) + "\n")
+        _json_out.write(machine_readable(frame, "json") + "\n")
         return 0
     pretty = frame.assign(success=frame.success.map("{:.2f}".format), first_diff=frame.first_diff.map("{:.4f}".format),
                           jerk=frame.jerk.map("{:.4f}".format), median_jerk=frame.median_jerk.map("{:.4f}".format),

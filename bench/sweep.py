@@ -95,8 +95,8 @@ def parse_seeds(text: str) -> tuple[int, ...]:
         low, high = int(first), int(last) if dash else int(first)
         if high < low:
             raise BenchError(f"--seeds {text!r}: the range {item.strip()} runs backwards")
-        seeds += [seed for seed in range(low, high + 1) if seed not in seeds]
-    return tuple(seeds)
+        seeds += range(low, high + 1)
+    return tuple(dict.fromkeys(seeds))  # a repeated seed is one run, first place kept
 
 
 def expand(methods: str, tasks: str, seeds: int | Sequence[int], base: str = "bet", profile: str = "quick",
