@@ -2,7 +2,9 @@
 approach exhibits significantly smoother behavior" than RL policies).
 
 ``bench smoothness DIR`` rolls out every done run's final policy (its last checkpoint, read only)
-and, once per base checkpoint, the base alone, on the evaluation's fixed seeds, and reports per
+and, once per base checkpoint and run seed, the base alone, on the evaluation's fixed seeds (a
+run's seed fixes its evaluation episodes, so each run is paired with its base on the very same
+episodes; the base alone needs no checkpoint of the run), and reports per
 episode the mean squared first difference of the actions, ||a_{t+1} - a_t||^2, and the action
 jerk, the mean squared second difference ||a_{t+2} - 2 a_{t+1} + a_t||^2 (both averaged over
 time steps and action dims), with success. Checkpoints are not in git (a study's README says how
@@ -91,8 +93,8 @@ def recorded_rollouts(engine, mode: str, episodes: int, policy=None) -> list[dic
     return rows
 
 
-def engine_from_run(run_dir: Path, eval_episodes: int):
-    """The engine of a stored run, resumed from its last checkpoint, writing nothing."""
+def engine_from_run(run_dir: Path, eval_episodes: int, resume: bool = True):
+    """The engine of a stored run, resumed from its last checkpoint (``resume``), writing nothing."""
     from bench.training import build_engine, file_sha256, load_base, resolve, stored_overrides
     from tasks.registry import get_task
 
@@ -120,7 +122,7 @@ def engine_from_run(run_dir: Path, eval_episodes: int):
         demos = lambda num: task_demos(get_task(resolved.task), resolved.base_profile, path, num_demos=num,  # noqa: E731
                                        progress=False).dataset
     engine = build_engine(resolved, ReadOnlyStore(run_dir), make_base, chunk, progress=False, demos=demos)
-    if not engine.resume():
+    if resume and not engine.resume():
         engine.close()
         raise BenchError(f"{run_dir}: no checkpoint to roll out (checkpoints are not in git: `bench reproduce RUN_DIR --keep-checkpoints` makes it again)")
     return engine, stored.get("base_checkpoint"), info
@@ -155,7 +157,7 @@ def _base_label(info: dict, checkpoint: str | None) -> str:
 def _roll_out(run_dir: Path, episodes: int, record: dict | None, with_base: bool, progress) -> dict:
     """Roll out what ``record`` lacks (the run's policy; its base, if ``with_base``) and write the
     run's record; raises BenchError where the checkpoint or base is not here."""
-    engine, checkpoint, info = engine_from_run(run_dir, episodes)
+    engine, checkpoint, info = engine_from_run(run_dir, episodes, resume=record is None)
     try:
         if record is None:
             progress(f"smoothness: {info['task']} {info['method']}/{run_dir.parent.name} seed={info['seed']}")
@@ -177,7 +179,8 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
     """One row per rolled-out episode: task, policy (a method/variant, or ``base``), seed, success,
     length, first_diff, jerk. A run's own record serves where it holds ``episodes`` episodes of
     its final policy (``rerun``: rolled out again where possible); each base checkpoint is rolled
-    out once, on the seeds of the first run that has or can give its rows. Done runs with neither
+    out once per run seed, on that seed's episodes, by the first run of the seed that has or can
+    give its rows (its base checkpoint is all it needs). Done runs with neither
     a record nor their checkpoint and base here are left out, each said through ``progress``;
     none left is an error."""
     runs = [d for d in rundir.find_runs(root) if (d / rundir.DONE).exists()]
@@ -193,11 +196,13 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
             progress(f"smoothness: {info['task']} {info['method']}/{run_dir.parent.name} seed={info['seed']} "
                      f"(recorded)")
         records.append((run_dir, info, record))
-    bases = {r["base"]["label"] for _, _, r in records if r is not None and "base" in r}
+    # (base label, seed): the base alone on that seed's episodes, rolled out or recorded
+    bases = {(r["base"]["label"], info["seed"]) for _, info, r in records if r is not None and "base" in r}
     rows, drawn = [], set()
     for run_dir, info, record in records:
         checkpoint = rundir.read_json(run_dir / rundir.CONFIG).get("base_checkpoint")
-        with_base = (base and _base_label(info, checkpoint) not in bases
+        pair = (_base_label(info, checkpoint), info["seed"])
+        with_base = (base and pair not in bases
                      and (record is None or (record.get("uses_base") and "base" not in record)))
         if record is None or with_base:
             try:
@@ -207,15 +212,16 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
                     skipped.append(str(error))
                     progress(f"smoothness: skipped {error}")
                     continue
+                progress(f"smoothness: {pair[0]} not rolled out on seed {pair[1]}'s episodes: {error}")
             if "base" in record:
-                bases.add(record["base"]["label"])
+                bases.add((record["base"]["label"], info["seed"]))
         keys = {"task": info["task"], "seed": info["seed"]}
         its_base = _base_label(info, checkpoint) if record.get("uses_base") else None
         rows += [{**keys, "policy": f"{info['method']}/{run_dir.parent.name}", "base": its_base, **row}
                  for row in record["policy"]]
-        if base and "base" in record and record["base"]["label"] not in drawn:  # once, if two machines rolled it
+        if base and "base" in record and (record["base"]["label"], info["seed"]) not in drawn:  # once a seed
             label = record["base"]["label"]
-            drawn.add(label)
+            drawn.add((label, info["seed"]))
             rows += [{**keys, "policy": label, "base": label, **row} for row in record["base"]["rows"]]
     if not rows:
         raise BenchError(f"nothing under {root} to roll out: {skipped[0]}"
@@ -225,8 +231,9 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
 
 def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per task and policy: runs, episodes, success, the mean first difference and jerk, and
-    ``jerk_vs_base``: that jerk over the mean jerk of the bases its runs refined (each base
-    rolled out alone; NaN where none was), the paper's smoothness claim as one ratio. Jerk is
+    ``jerk_vs_base``: that jerk over the base's alone on the very same episodes (the bases its
+    runs refined, on each run seed's episodes; episodes whose seed's base was not rolled out are
+    left out of the ratio, NaN where none was), the paper's smoothness claim as one ratio. Jerk is
     heavy-tailed (a few violent episodes carry a mean), so ``median_jerk`` and ``median_vs_base``
     (the same ratio of medians) show the typical episode."""
     keys = ["task", "policy"]
@@ -234,11 +241,11 @@ def summarise(episodes: pd.DataFrame) -> pd.DataFrame:
     frame = pd.DataFrame({"runs": grouped.seed.nunique(), "episodes": grouped.size(), "success": grouped.success.mean(),
                           "first_diff": grouped.first_diff.mean(), "jerk": grouped.jerk.mean(),
                           "median_jerk": grouped.jerk.median()})
-    alone = episodes[episodes.policy == episodes.base].groupby(keys).jerk
-    bases = pd.DataFrame({"base_jerk": alone.mean(), "base_median": alone.median()})
-    paired = episodes.merge(bases, left_on=["task", "base"], right_index=True)  # episodes whose base was rolled out
-    known = paired.groupby(keys)  # groups with no base rolled out get NaN below
-    frame["jerk_vs_base"] = known.jerk.mean() / known.base_jerk.mean()
-    # each paired episode weighs its own base's median, as the mean ratio weighs its base's mean
-    frame["median_vs_base"] = known.jerk.median() / known.base_median.mean()
+    on = ["task", "base", "seed"]
+    alone = episodes[episodes.policy == episodes.base]
+    mine = episodes.merge(alone[on].drop_duplicates(), on=on)  # the episodes whose seed's base was rolled out
+    # the base alone on those very episodes (each seed's once, however many of the group's runs had it)
+    theirs = mine[["policy", *on]].drop_duplicates().merge(alone[[*on, "jerk"]], on=on).groupby(keys).jerk
+    frame["jerk_vs_base"] = mine.groupby(keys).jerk.mean() / theirs.mean()  # NaN where no base was rolled out
+    frame["median_vs_base"] = mine.groupby(keys).jerk.median() / theirs.median()
     return frame.reset_index()

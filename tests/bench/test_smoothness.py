@@ -22,7 +22,7 @@ def test_action_differences_by_hand():
     assert np.isnan(action_differences(actions[:1])[0])
 
 
-def test_jerk_vs_base_divides_by_the_bases_each_groups_runs_refined():
+def test_jerk_vs_base_divides_by_the_bases_each_groups_runs_refined_on_their_own_seeds_episodes():
     import pandas as pd
 
     from bench.smoothness import summarise
@@ -31,21 +31,28 @@ def test_jerk_vs_base_divides_by_the_bases_each_groups_runs_refined():
         return [{"task": "t", "policy": policy, "base": base, "seed": seed, "success": 1.0, "length": 10,
                  "first_diff": 0.1, "jerk": j} for j in jerks]
 
-    episodes = pd.DataFrame(rows("base (a)", "base (a)", 0, [1.0, 3.0]) + rows("base (b)", "base (b)", 5, [4.0])
+    episodes = pd.DataFrame(rows("base (a)", "base (a)", 0, [1.0, 3.0]) + rows("base (a)", "base (a)", 3, [6.0])
+                            + rows("base (b)", "base (b)", 5, [4.0])
                             + rows("m/mlp", "base (a)", 0, [4.0, 4.0]) + rows("m/mlp", "base (b)", 5, [10.0])
+                            + rows("p/mlp", "base (a)", 3, [12.0]) + rows("q/mlp", "base (a)", 4, [5.0])
                             + rows("n/mlp", "base (c)", 1, [1.0]) + rows("sac/mlp", None, 2, [5.0])
-                            + rows("v/mlp", "base (a)", 3, [2.0, 2.0, 80.0]))
+                            + rows("v/mlp", "base (a)", 0, [2.0, 2.0, 80.0]))
     frame = summarise(episodes).set_index("policy")
     assert frame.loc["base (a)", "jerk_vs_base"] == frame.loc["base (b)", "jerk_vs_base"] == 1.0
-    # m's episodes: jerk mean 6, against its episodes' bases 2, 2 and 4 (mean 8/3)
+    assert frame.loc["base (a)", "runs"] == 2 and frame.loc["base (a)", "episodes"] == 3  # two seeds' episodes
+    # m's episodes: jerk mean 6, against its episodes' bases on seed 0 (2, 2) and seed 5 (4): mean 8/3
     assert frame.loc["m/mlp", "jerk_vs_base"] == pytest.approx(6 / (8 / 3))
     assert frame.loc["m/mlp", "runs"] == 2 and frame.loc["m/mlp", "episodes"] == 3
-    # the typical episode: m's median jerk 4 against its episodes' bases' medians 2, 2 and 4
-    assert frame.loc["m/mlp", "median_jerk"] == 4.0 and frame.loc["base (a)", "median_jerk"] == 2.0
-    assert frame.loc["m/mlp", "median_vs_base"] == pytest.approx(4 / (8 / 3))
+    # p ran on seed 3, whose base episodes have jerk 6 (not base (a)'s 10/3 over both seeds)
+    assert frame.loc["p/mlp", "jerk_vs_base"] == pytest.approx(12 / 6)
+    # the typical episode: m's median jerk 4 against its base's on the same episodes (1, 3, 4)
+    assert frame.loc["m/mlp", "median_jerk"] == 4.0 and frame.loc["base (a)", "median_jerk"] == 3.0
+    assert frame.loc["m/mlp", "median_vs_base"] == pytest.approx(4 / 3)
+    assert frame.loc["base (a)", "median_vs_base"] == frame.loc["base (b)", "median_vs_base"] == 1.0
     # one violent episode carries the mean, not the median
     assert frame.loc["v/mlp", "jerk_vs_base"] == pytest.approx((2 + 2 + 80) / 3 / 2)
     assert frame.loc["v/mlp", "median_vs_base"] == 1.0
+    assert np.isnan(frame.loc["q/mlp", "jerk_vs_base"])  # its base was not rolled out on seed 4's episodes
     assert np.isnan(frame.loc["n/mlp", "jerk_vs_base"])  # its base was never rolled out
     assert np.isnan(frame.loc["sac/mlp", "jerk_vs_base"])  # no base at all
     assert np.isnan(frame.loc["n/mlp", "median_vs_base"]) and np.isnan(frame.loc["sac/mlp", "median_vs_base"])
@@ -141,3 +148,36 @@ def test_the_base_row_is_the_checkpoints_base_even_from_a_fish_run_whose_step_0_
         bases[method] = next(r for r in json.loads(result.stdout) if r["policy"].startswith("base"))
     # the same checkpoint on the same fixed seeds: the same base, not FISH's nearest-neighbour policy
     assert bases["fish"] == bases["policy_decorator"]
+
+
+def test_each_seeds_runs_meet_the_base_on_their_own_episodes_rolled_out_without_their_checkpoint(tmp_path):
+    from tests.methods.test_online import TINY, tiny_base
+
+    root, ckpt = tmp_path / "sweep", tiny_base(tmp_path)
+    sets = [arg for item in TINY for arg in ("--set", item)]
+    for seed in (0, 1):
+        done = subprocess.run([sys.executable, "-m", "bench.cli", "train", "adroit/Door", "--method", "policy_decorator",
+                               "--base", "mlp", "--base-ckpt", str(ckpt), "--steps", "400", "--seed", str(seed),
+                               "--out", str(root / f"adroit/Door/policy_decorator/mlp/seed={seed}"), *sets],
+                              capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-1500:]
+
+    def smoothness():
+        result = subprocess.run([sys.executable, "-m", "bench.cli", "smoothness", str(root), "--episodes", "4", "--json"],
+                                capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr[-1500:]
+        return {r["policy"]: r for r in json.loads(result.stdout)}, result.stderr
+
+    rows, _ = smoothness()
+    base = next(r for p, r in rows.items() if p.startswith("base"))
+    assert (base["runs"], base["episodes"]) == (2, 8)  # the base alone on each seed's episodes
+    one = root / "adroit/Door/policy_decorator/mlp/seed=1"
+    record = json.loads((one / "smoothness.json").read_text())
+    zero = json.loads((one.parent / "seed=0/smoothness.json").read_text())
+    assert record["base"]["label"] == zero["base"]["label"] and record["base"]["rows"] != zero["base"]["rows"]
+    rolled_with_the_policy = record.pop("base")
+    (one / "smoothness.json").write_text(json.dumps(record))
+    shutil.rmtree(one / "checkpoints")  # the policy's rollouts recorded, its checkpoint elsewhere; the base is here
+    again, log = smoothness()
+    assert again == rows and "on seed 1's episodes" in log
+    assert json.loads((one / "smoothness.json").read_text())["base"] == rolled_with_the_policy
