@@ -154,6 +154,11 @@ def _base_label(info: dict, checkpoint: str | None) -> str:
     return f"base ({key}, {digest[:8]})" if digest else f"base ({key})"
 
 
+def _recorded_base(record: dict | None, info: dict) -> tuple[str, int] | None:
+    """(base label, seed) of the base rows a run's record holds: its base on that seed's episodes."""
+    return (record["base"]["label"], info["seed"]) if record is not None and "base" in record else None
+
+
 def _roll_out(run_dir: Path, episodes: int, record: dict | None, with_base: bool, progress) -> dict:
     """Roll out what ``record`` lacks (the run's policy; its base, if ``with_base``) and write the
     run's record; raises BenchError where the checkpoint or base is not here."""
@@ -197,7 +202,7 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
                      f"(recorded)")
         records.append((run_dir, info, record))
     # (base label, seed): the base alone on that seed's episodes, rolled out or recorded
-    bases = {(r["base"]["label"], info["seed"]) for _, info, r in records if r is not None and "base" in r}
+    bases = {_recorded_base(r, info) for _, info, r in records} - {None}
     rows, drawn = [], set()
     for run_dir, info, record in records:
         checkpoint = rundir.read_json(run_dir / rundir.CONFIG).get("base_checkpoint")
@@ -213,15 +218,16 @@ def smoothness(root: Path, episodes: int = 50, base: bool = True, rerun: bool = 
                     progress(f"smoothness: skipped {error}")
                     continue
                 progress(f"smoothness: {pair[0]} not rolled out on seed {pair[1]}'s episodes: {error}")
-            if "base" in record:
-                bases.add((record["base"]["label"], info["seed"]))
+        recorded = _recorded_base(record, info)
+        if recorded:
+            bases.add(recorded)
         keys = {"task": info["task"], "seed": info["seed"]}
-        its_base = _base_label(info, checkpoint) if record.get("uses_base") else None
+        its_base = pair[0] if record.get("uses_base") else None
         rows += [{**keys, "policy": f"{info['method']}/{run_dir.parent.name}", "base": its_base, **row}
                  for row in record["policy"]]
-        if base and "base" in record and (record["base"]["label"], info["seed"]) not in drawn:  # once a seed
-            label = record["base"]["label"]
-            drawn.add((label, info["seed"]))
+        if base and recorded and recorded not in drawn:  # each base on each seed's episodes once
+            drawn.add(recorded)
+            label = recorded[0]
             rows += [{**keys, "policy": label, "base": label, **row} for row in record["base"]["rows"]]
     if not rows:
         raise BenchError(f"nothing under {root} to roll out: {skipped[0]}"
