@@ -8,12 +8,19 @@
         best.pt              the first checkpoint with the best selection success
         result.json          written last: best and final success, evaluations
 
+A run is trained in ``<key>.partial``, which also holds ``resume.pt`` (weights, optimizer,
+schedule, RNG and selection state, every ``methods.base.train.RESUME_EVERY`` steps): a trainer
+killed at any moment goes on from there when the same command runs again, to the weights an
+uninterrupted run ends with. A partial run carried from another machine (its directory copied,
+a few MB) is taken up with ``train_base(..., resume_from=DIR)`` (``bench train-base --resume-from``).
+
 ``key`` hashes the task, the demonstrations and the training config, so the same request
 returns the stored run instead of training again. A run is trained in ``<key>.partial`` and
 renamed when complete, so a killed training never leaves a run that looks finished. One process
 trains a key at a time: it holds ``<key>.lock`` (flock, dropped by the kernel when the process
 dies); a second process asking for the same key says so and waits, then finds the stored run.
-A ``.partial`` left by a killed trainer is removed by the next one, under the lock.
+A ``.partial`` left by a killed trainer is resumed by the next one under the lock, or removed
+when it has no resume state yet.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from bench.rundir import atomic_save, atomic_write, csv_text, read_json, write_json
 from methods.base.frozen import checkpoint_payload
@@ -40,7 +48,7 @@ from tasks.errors import BenchError
 from tasks.registry import TaskSpec
 
 QUICK_NUM_DEMOS = 100  # generated ManiSkill demos used by the quick profile by default
-RESULT, BEST = "result.json", "best.pt"
+RESULT, BEST, RESUME = "result.json", "best.pt", "resume.pt"
 
 
 @dataclass
@@ -83,6 +91,13 @@ class BaseRunFiles:
             if rows:
                 atomic_write(self.run_dir / name, csv_text(rows))
 
+    def save_resume(self, state: dict) -> None:
+        atomic_save(state, self.run_dir / RESUME)
+
+    def load_resume(self) -> dict | None:
+        path = self.run_dir / RESUME
+        return torch.load(path, weights_only=True) if path.exists() else None
+
 
 def dataset_fingerprint(dataset: DemoDataset) -> str:
     h = hashlib.sha256()
@@ -109,14 +124,18 @@ def run_key(spec: TaskSpec, config: BaseTrainConfig, fingerprint: str) -> str:
 
 
 def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, root: Path,
-               force: bool = False, progress: bool = True) -> BaseTrainResult:
-    """Train (or fetch from ``root``) a base policy."""
+               force: bool = False, progress: bool = True, resume_from: Path | None = None) -> BaseTrainResult:
+    """Train (or fetch from ``root``) a base policy; ``resume_from``: a partial run of the same key
+    copied from elsewhere (its ``<key>.partial`` directory), taken up instead of starting over."""
     if config.num_demos is not None and config.vision is None:  # image demos are cut before rendering
         if config.num_demos > dataset.num_episodes:
             raise BenchError(f"num_demos={config.num_demos} but the dataset has {dataset.num_episodes} episodes")
         dataset = DemoDataset(dataset.episodes[:config.num_demos], dataset.meta)
     dataset.validate_for(spec, "demonstrations")
-    run_dir = root / spec.suite / spec.name / config.arch / run_key(spec, config, dataset_fingerprint(dataset))
+    key = run_key(spec, config, dataset_fingerprint(dataset))
+    run_dir = root / spec.suite / spec.name / config.arch / key
+    if resume_from is not None:
+        _check_carried(Path(resume_from), key)
     if (run_dir / RESULT).exists() and not force:
         return _result_from(run_dir, cached=True)
     with key_lock(run_dir) as waited:
@@ -125,14 +144,33 @@ def train_base(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, ro
         if run_dir.exists():
             shutil.rmtree(run_dir)  # a forced run starts over
         partial = run_dir.with_name(run_dir.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)  # a killed trainer's; nobody else writes it (the lock)
-        meta = json.loads(json.dumps(dataset.meta, default=str))
-        write_json(partial / "config.json", {"task": spec.id, "config": to_dict(config),
-                                             "dataset": {**dataset.summary(), **meta}})
+        if resume_from is not None and Path(resume_from).resolve() != partial.resolve():
+            shutil.rmtree(partial, ignore_errors=True)
+            shutil.copytree(resume_from, partial)
+        elif force or not (partial / RESUME).exists():
+            shutil.rmtree(partial, ignore_errors=True)  # a killed trainer's; nobody else writes it (the lock)
+        if not (partial / RESUME).exists():
+            meta = json.loads(json.dumps(dataset.meta, default=str))
+            write_json(partial / "config.json", {"task": spec.id, "key": key, "config": to_dict(config),
+                                                 "dataset": {**dataset.summary(), **meta}})
+        if progress:
+            print(f"bench: training base {key} in {partial} (resumable: the same command goes on after a kill)",
+                  file=sys.stderr, flush=True)
         result = fit(spec, dataset, config, BaseRunFiles(partial), progress)
         write_json(partial / RESULT, result)
+        (partial / RESUME).unlink(missing_ok=True)  # optimizer state: only a partial run needs it
         os.replace(partial, run_dir)
     return _result_from(run_dir, cached=False)
+
+
+def _check_carried(carried: Path, key: str) -> None:
+    """A carried partial run must be this request's: the same task, demos and config."""
+    if not (carried / RESUME).exists() or not (carried / "config.json").exists():
+        raise BenchError(f"--resume-from {carried}: not a partial base run (it needs config.json and {RESUME})")
+    carried_key = read_json(carried / "config.json").get("key")
+    if carried_key != key:
+        raise BenchError(f"--resume-from {carried}: a partial run of base {carried_key}, but this command trains "
+                         f"base {key} (another task, demos or config); give the command that started it")
 
 
 @contextmanager
@@ -158,7 +196,8 @@ def key_lock(run_dir: Path):
 def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[str] | None = None,
                 seed: int = 0, demos_path: str | None = None, minari_id: str | None = None,
                 num_demos: int | None = None, force: bool = False, progress: bool = True,
-                file_hint: str = "--demos PATH", obs_mode: str = "state") -> tuple[BaseTrainResult, DemoResult]:
+                file_hint: str = "--demos PATH", obs_mode: str = "state",
+                resume_from: str | None = None) -> tuple[BaseTrainResult, DemoResult]:
     """A trained base policy for ``task``: from the store, or trained now. Online runs use this.
 
     Args:
@@ -174,6 +213,7 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
         file_hint: how the calling command takes a demonstration file (for error messages).
         obs_mode: ``rgb`` trains an image base on the demos re-rendered (``tasks.image_demos``,
             cached; demos whose replay leaves their record are left out, and said so).
+        resume_from: a partial run of this base copied from another machine, to go on from.
     """
     from tasks.demos import data_dir
     from tasks.registry import get_task
@@ -186,7 +226,8 @@ def obtain_base(task: str, arch: str, profile: str = "quick", overrides: list[st
     if not _generated(spec, demos_path, minari_id) and num_demos:
         config = replace(config, num_demos=num_demos)  # the first N of the file, in the key
     dataset = demos.dataset if obs_mode == "state" else rendered_demos(spec, demos.dataset, config.num_demos)
-    result = train_base(spec, dataset, config, data_dir() / "base", force=force, progress=progress)
+    result = train_base(spec, dataset, config, data_dir() / "base", force=force, progress=progress,
+                        resume_from=None if resume_from is None else Path(resume_from))
     return result, demos
 
 

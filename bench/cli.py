@@ -177,7 +177,8 @@ def cmd_train_base(args) -> int:
     _set_threads(args.threads)
     result, demos = obtain_base(args.task, args.arch, args.profile, args.set, args.seed,
                                 demos_path=args.demos, minari_id=args.minari,
-                                num_demos=args.num_demos, force=args.force, obs_mode=args.obs_mode)
+                                num_demos=args.num_demos, force=args.force, obs_mode=args.obs_mode,
+                                resume_from=args.resume_from)
     summary = {"task": args.task, "arch": args.arch, "profile": args.profile, "obs_mode": args.obs_mode,
                "demos": str(demos.path),
                **result.summary()}
@@ -552,6 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rgb: an image base (camera frames plus the robot's joints) on the demos re-rendered")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="retrain even if this run is stored")
+    p.add_argument("--resume-from", default=None, metavar="DIR",
+                   help="go on from a partial run of this base copied from another machine (its <key>.partial "
+                        "directory; a killed run on this machine resumes without it)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's, all cores); 1 per process when several run at once")
     p.add_argument("--target-success", type=float, default=None,

@@ -11,6 +11,7 @@ base-policy store, which also returns a stored run instead of training again).
 from __future__ import annotations
 
 import copy
+import json
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -207,17 +208,22 @@ def _lr_lambda(optim: OptimConfig):
         if step < optim.warmup:
             return (step + 1) / optim.warmup
         progress = (step - optim.warmup) / max(1, optim.steps - optim.warmup)
-        return 0.5 * (1 + np.cos(np.pi * min(progress, 1.0)))
+        return float(0.5 * (1 + np.cos(np.pi * min(progress, 1.0))))  # a plain float: resume states load weights-only
     return f
 
 
+RESUME_EVERY = 100  # steps between resume states: the log cadence, so no loss is left unlogged in one
+
+
 class TrainSink(Protocol):
-    """Where ``fit`` puts its checkpoints and logs."""
+    """Where ``fit`` puts its checkpoints, logs and resume state."""
 
     def save_checkpoint(self, step: int, model: BaseModel, stats, task_id: str, metrics: dict,
                         rollout_mode: str = "eval") -> str: ...
     def set_best(self, name: str) -> None: ...
     def write_logs(self, log_rows: list[dict], evals: list[dict]) -> None: ...
+    def save_resume(self, state: dict) -> None: ...
+    def load_resume(self) -> dict | None: ...
 
 
 def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: TrainSink, progress: bool) -> dict:
@@ -246,10 +252,29 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
                             obs_mode="state" if eval_encoder is None else "rgb", encoder=eval_encoder)
     evals, log_rows, best, best_model = [], [], (-1.0, 0), None
     mode = config.eval.rollout_mode
-    start, losses = time.time(), []
+    first, elapsed = 1, 0.0
+    state = sink.load_resume()
+    if state is not None:  # a killed run goes on from its last resume state, to the same weights
+        records = json.loads(state["records"])
+        first, elapsed, best = state["step"] + 1, state["elapsed"], tuple(records["best"])
+        log_rows, evals = records["log_rows"], records["evals"]
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        if state["best_model"] is not None:
+            best_model = copy.deepcopy(ema if ema is not None else model)
+            best_model.load_state_dict(state["best_model"])
+        generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        if progress:
+            print(f"{config.arch} {spec.id}: resuming at step {first} of {o.steps}", file=sys.stderr, flush=True)
+    start, losses = time.time() - elapsed, []
     bar = _bar(o.steps, f"{config.arch} {spec.id}", progress)
+    bar.update(first - 1)
     try:
-        for step in range(1, o.steps + 1):
+        for step in range(first, o.steps + 1):
             model.train()
             obs, actions = sampler.batch(torch.randint(len(sampler), (o.batch_size,), generator=generator))
             if o.obs_noise > 0:  # drawn only when on, so bases trained without it keep their numbers
@@ -286,6 +311,15 @@ def fit(spec: TaskSpec, dataset: DemoDataset, config: BaseTrainConfig, sink: Tra
                           f"{metrics['success_once']:.2f}, best {best[0]:.2f}, "
                           f"{time.time() - start:.0f} s", file=sys.stderr, flush=True)
                 sink.write_logs(log_rows, evals)
+            if step % RESUME_EVERY == 0 or step == o.steps:  # after the step's log row and evaluation
+                sink.save_resume({
+                    "step": step, "elapsed": time.time() - start,
+                    "records": json.dumps({"best": best, "log_rows": log_rows, "evals": evals}, default=float),
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(), "schedule": schedule.state_dict(),
+                    "ema": None if ema is None else ema.state_dict(),
+                    "best_model": None if best_model is None else best_model.state_dict(),
+                    "generator": generator.get_state(), "torch_rng": torch.get_rng_state()})
             bar.update(1)
         bar.close()
         train_time = time.time() - start

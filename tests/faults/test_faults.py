@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -127,3 +128,81 @@ def test_a_failed_or_killed_write_of_the_base_store_is_retrained_to_the_same_bas
     assert [e["success_once"] for e in json.loads(open(second["run_dir"] + "/result.json").read())["evals"]] == \
         [e["success_once"] for e in json.loads(open(first["run_dir"] + "/result.json").read())["evals"]]
     assert not (store / (os.path.basename(second["run_dir"]) + ".partial")).exists()
+
+
+# a tiny BeT long enough for three resume states (every RESUME_EVERY = 100 steps), with the quick
+# profile's warm-up and cosine schedule and dropout, so every piece of resume state matters
+BET_LONG = ["--arch", "bet", "--set", "model.layers=1", "--set", "model.context=3", "--set", "optim.steps=300",
+            "--set", "eval.every=100", "--set", "eval.episodes=2", "--set", "eval.final_episodes=2",
+            "--set", "eval.envs=2"]
+
+
+def _base_numbers(run_dir):
+    """A base run's numbers: every checkpoint's weights, the selection evaluations, the losses."""
+    import torch
+
+    result = json.loads((run_dir / "result.json").read_text())
+    weights = {p.name: torch.load(p, weights_only=True)["state_dict"] for p in sorted((run_dir / "checkpoints").glob("*.pt"))}
+    with open(run_dir / "train_log.csv") as f:
+        losses = [(row["step"], row["loss"], row["lr"]) for row in csv.DictReader(f)]
+    evals = [(e["step"], e["success_once"]) for e in result["evals"]]
+    return weights, evals, losses, (result["best_step"], result["final_success"])
+
+
+def _same(a, b) -> bool:
+    import torch
+
+    weights_a, *rest_a = a
+    weights_b, *rest_b = b
+    return rest_a == rest_b and weights_a.keys() == weights_b.keys() and all(
+        weights_a[n].keys() == weights_b[n].keys() and all(torch.equal(weights_a[n][k], weights_b[n][k])
+                                                           for k in weights_a[n]) for n in weights_a)
+
+
+@pytest.fixture(scope="module")
+def base_clean(tmp_path_factory):
+    from tests.conftest import write_flat_npz
+
+    root = tmp_path_factory.mktemp("base_resume")
+    demos = root / "door.npz"
+    write_flat_npz(demos, 39, 28, [40, 30, 50])
+    args = ["train-base", "adroit/Door", "--demos", str(demos), "--json", "--threads", "1", *BET_LONG]
+    clean = _bench(*args, data=root / "clean", fault="count:0")
+    assert clean.returncode == 0, clean.stderr[-1500:]
+    return root, args, _base_numbers(Path(json.loads(clean.stdout)["run_dir"])), _writes(clean.stderr)
+
+
+@pytest.mark.parametrize("point", [0.4, 0.75, 0.97])
+def test_base_training_killed_mid_run_resumes_to_the_weights_of_an_uninterrupted_run(base_clean, point):
+    root, args, clean, writes = base_clean
+    data = root / f"killed{point}"
+    assert _bench(*args, data=data, fault=f"kill:{int(writes * point)}").returncode == 137
+    partial = next((data / "base" / "adroit" / "Door" / "bet").glob("*.partial"))
+    resumed_at = torch_load_step(partial / "resume.pt") + 1
+    again = _bench(*args, data=data)
+    assert again.returncode == 0, again.stderr[-1500:]
+    assert f"resuming at step {resumed_at} of 300" in again.stderr and resumed_at > 1
+    run_dir = Path(json.loads(again.stdout)["run_dir"])
+    assert _same(_base_numbers(run_dir), clean)
+    assert not partial.exists() and not (run_dir / "resume.pt").exists()
+
+
+def test_a_partial_base_run_carried_to_another_machine_resumes_there(base_clean, tmp_path):
+    root, args, clean, writes = base_clean
+    here = tmp_path / "here"
+    assert _bench(*args, data=here, fault=f"kill:{writes // 2}").returncode == 137
+    partial = next((here / "base" / "adroit" / "Door" / "bet").glob("*.partial"))
+    carried = shutil.copytree(partial, tmp_path / "carried")  # as committed to git and checked out elsewhere
+    other = _bench(*args, "--seed", "1", "--resume-from", str(carried), data=tmp_path / "there")
+    assert other.returncode == 2 and "but this command trains base" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
+    there = _bench(*args, "--resume-from", str(carried), data=tmp_path / "there")
+    assert there.returncode == 0, there.stderr[-1500:]
+    assert "resuming at step" in there.stderr
+    assert _same(_base_numbers(Path(json.loads(there.stdout)["run_dir"])), clean)
+
+
+def torch_load_step(path) -> int:
+    import torch
+
+    return int(torch.load(path, weights_only=True)["step"])
