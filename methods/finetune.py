@@ -6,9 +6,13 @@ the untrained actor acts exactly as the base: with the paper's "modified" base (
 train-base --set model.tanh_head=True --set model.action_scale=0.5``, ``tab:bet_modified``) the
 actor samples u ~ N(pre, std) around the head's pre-tanh output and acts ``shift + tanh(u)``
 (BeT: ``shift`` is the chosen bin's centre, a constant with unit Jacobian, so the log-prob is
-the squashed Gaussian's on the offset); a plain head is read back through atanh of its clamped
-action, where a dimension at the bound gets no gradient. Actions live in the model's scaled,
-normalised units (what the critic sees); ``env_action`` maps them to the env.
+the squashed Gaussian's on the offset); a plain head's action x is read back as a shift x - c
+plus tanh(atanh(c)), c = x clamped to +-0.999, so it samples around x, every dimension keeps a
+unit gradient, and the deterministic actor is the base's own output (no clamp: a plain base acts
+past +-1 of its normalised units, inside the env's bounds). Actions live in the model's scaled,
+normalised units (what the critic sees); ``env_action`` maps them to the env. A fixed std
+(``sac.fixed_std``, ROT) and its clip are in env-action units, as ROT's config. A base acting
+with dropout (``base_rollout=dropout``) is refused: the actor's noise must be its only randomness.
 
 What learns (``add_adapters``): LoRA adapters (B = 0 at init, so the output is unchanged) and
 the actor's log-std; the base weights stay frozen. Where the adapters go follows the paper for
@@ -188,7 +192,8 @@ def add_adapters(model: nn.Module, rank: int, alpha: float) -> list[str]:
 class BaseActor(nn.Module):
     """The base network as SAC's actor over flattened observation windows; called like the
     engine's actors, ``actor(x, generator, deterministic, clip_noise) -> (action, log_prob)``.
-    With ``fixed_std`` (ROT) it explores DrQ-v2's way: the mean plus clipped Gaussian noise."""
+    With ``fixed_std`` (ROT) it explores DrQ-v2's way: the mean plus clipped Gaussian noise, std
+    and clip in env-action units (ROT's 0.1 and 0.3 act on the env's [-1, 1] actions)."""
 
     def __init__(self, model, normalizer, history: int, lora_rank: int, lora_alpha: float, init_log_std: float,
                  log_std_range: tuple[float, float], fixed_std: float | None = None, noise_clip: float = 0.3):
@@ -199,6 +204,8 @@ class BaseActor(nn.Module):
         self.train()
         self.register_buffer("act_center", normalizer.act_center.clone().float())
         self.register_buffer("act_half_range", normalizer.act_half_range.clone().float())
+        # one env-action unit in the actor's units, per dimension (the inverse of ``env_action``'s slope)
+        self.register_buffer("env_unit", model.action_scale / self.act_half_range)
         self.history, self.obs_dim, self.act_dim = history, model.obs_dim, model.act_dim
         self.fixed_std, self.noise_clip = fixed_std, noise_clip
         self.log_std = nn.Parameter(torch.full((model.act_dim,), float(init_log_std))) if fixed_std is None else None
@@ -217,22 +224,28 @@ class BaseActor(nn.Module):
     def parts(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(shift, pre) with the base's action ``shift + tanh(pre)`` in the model's scaled units."""
         shift, pre = self.model.regression_parts(window)
-        if not self.model.tanh_head:  # a plain head: its action read back through atanh
-            return torch.zeros_like(pre), torch.atanh((shift + pre).clamp(-0.999, 0.999))
-        return shift, pre
+        if self.model.tanh_head:
+            return shift, pre
+        # a plain head: the part of x past +-0.999 is a shift (atanh of it would move the action)
+        action = shift + pre
+        inside = action.clamp(-0.999, 0.999)
+        return action - inside, torch.atanh(inside)
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
                 clip_noise: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        shift, pre = self.parts(x.view(len(x), self.history, self.obs_dim))
-        if deterministic:
-            return shift + torch.tanh(pre), None
+        window = x.view(len(x), self.history, self.obs_dim)
+        if deterministic:  # the base's own action, bit for bit on either head
+            shift, pre = self.model.regression_parts(window)
+            return shift + self.model.squash(pre), None
+        shift, pre = self.parts(window)
         if self.fixed_std is None:
             log_std = self.log_std.clamp(self.log_std_min, self.log_std_max).expand_as(pre)
             action, log_prob = squashed_sample(pre, log_std, generator)
             return shift + action, log_prob
-        noise = torch.randn(pre.shape, generator=generator, device=pre.device) * self.fixed_std
+        noise = torch.randn(pre.shape, generator=generator, device=pre.device) * (self.fixed_std * self.env_unit)
         if clip_noise:
-            noise = noise.clamp(-self.noise_clip, self.noise_clip)
+            clip = self.noise_clip * self.env_unit
+            noise = torch.maximum(torch.minimum(noise, clip), -clip)
         action = torch.tanh(pre) + noise
         action = action - action.detach() + action.detach().clamp(-1, 1)  # straight-through, as FixedStdActor
         return shift + action, torch.zeros(len(x), device=x.device)
@@ -249,6 +262,10 @@ class BaseActor(nn.Module):
         """The actor's output (scaled, normalised units) as env actions in [-1, 1]."""
         return (self.model.unscaled(out) * self.act_half_range + self.act_center).clamp(-1, 1)
 
+    def env_delta(self, delta: torch.Tensor) -> torch.Tensor:
+        """A difference of actor outputs in env-action units (no clamp)."""
+        return delta / self.env_unit
+
     def actor_units(self, env_action: torch.Tensor) -> torch.Tensor:
         """Env actions (demos) in the actor's output units (the inverse of ``env_action``)."""
         return self.model.scaled((env_action - self.act_center) / self.act_half_range)
@@ -261,8 +278,12 @@ class FinetuneOptions:
         ``fresh``: a new 3x256 MLP actor on the raw observation (the original RLPD / Cal-QL / ROT).
     lora_rank: LoRA rank of the adapters (0: fine-tune every weight of the base network).
     lora_alpha: LoRA scale numerator (the update is alpha / rank * B A x).
-    init_log_std: starting log-std of the exploration noise, in pre-tanh action units (-5: std
-        0.007, below what the fragile Door bases tolerate).
+    init_log_std: starting log-std of the exploration noise, in pre-tanh action units, with
+        either backbone (``ppo_finetune`` too; ``ppo.init_log_std`` is the residual actors').
+        -5 (std 0.007) because this noise lands on the base's own action: on the modified base
+        (x0.5) -1 is std ~0.7 in env units (Pen, 20 episodes: the exploring actor succeeds 0.25
+        at -1, 0.65 at -5, its mean 0.70), while Policy Decorator's and Residual RL's -1
+        (``ppo.init_log_std``) is on a residual that starts at zero, scaled by alpha in PD.
     """
 
     actor: str = "base"
@@ -300,6 +321,12 @@ class BaseActorMethod(BasePolicyMethod):
             raise BenchError(f"{self.name} fine-tunes a base acting one step at a time; {ctx.base_arch} acts in "
                              f"chunks of {self.chunk} (DIPO fine-tunes Diffusion Policy)")
         self.history = 1 if self.fresh else self.base.history_len
+        if not self.fresh and getattr(self.base, "rollout_mode", "eval") == "dropout":
+            # dropout masks are randomness the actor's log-prob does not know (SAC's entropy, PPO's
+            # ratio), and an actor without them is not the base the step-0 row evaluates
+            raise BenchError(f"{self.name} fine-tunes the base as its actor, whose noise must be its only randomness: "
+                             f"this base acts with dropout (base_rollout=dropout or its checkpoint's mode); run it "
+                             f"with --set base_rollout=eval")
 
     @property
     def base_at_step0(self) -> bool:

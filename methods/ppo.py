@@ -41,7 +41,11 @@ class PPOConfig:
         value_coef / entropy_coef: weights of the value loss and of the entropy bonus (estimated
             as -log pi of the sampled actions: a squashed Gaussian has no closed form).
         max_grad_norm: gradient-norm clip of actor and value network together.
-        init_log_std: starting log-std of the PPO actor (state independent, pre-tanh units).
+        init_log_std: starting log-std of ``GaussianActor`` (state independent, pre-tanh units):
+            the residual of Policy Decorator and Residual RL, which starts at zero (and Policy
+            Decorator scales by alpha), so -1 explores without moving the base far.
+            ``ppo_finetune``'s actor is the base itself and starts at ``method.init_log_std``
+            (-5, ``methods.finetune``): there the noise lands on the base's own action.
         hidden: hidden widths of the PPO actor and the value network.
     """
 

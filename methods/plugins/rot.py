@@ -13,11 +13,13 @@ when it ends (``methods.ot_reward``). The actor loss is
     (1 - lambda) * -min Q(s, pi(s)) + bc_weight * lambda * -log N(a_demo; mu(s_demo), 0.1)
 
 with the BC term over the base's whole output window (BeT predicts an action at every position
-of its context) and lambda the soft Q-filter, the share of the batch's states where
-min Q(s, a_BC) > min Q(s, a_pi) for actions sampled from each policy with clipped noise (ROT's
-code). ``method.actor=fresh`` is the original ROT's own actor: a new MLP behaviour-cloned for
-``bc_updates`` updates before the first env step. ROT's image encoder and 1024-wide networks
-are not used: states, and the shared 3x256 networks.
+of its context), std 0.1 in env-action units as ROT's (as the exploration noise, whatever the
+base's ``action_scale``), and lambda the soft Q-filter, the share of the batch's states where
+min Q(s, a_BC) > min Q(s, a_pi), a_BC the frozen BC actor's mean and a_pi the very clipped
+sample the actor loss scores (ROT's code, ``potil.py`` ``update_actor``). ``method.actor=fresh``
+is the original ROT's own actor: a new MLP behaviour-cloned for ``bc_updates`` updates before
+the first env step. ROT's image encoder and 1024-wide networks are not used: states, and the
+shared 3x256 networks.
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ class ROT(BaseActorMethod):
         self.trunk_target = None  # the critic trunk's copy the transport reward reads
         self._decisions, self._refreshed_at = 0, None
         self._lambda = torch.zeros(())
-        self._update_noise = self.generator  # the filter's noise; a device generator after ``to``
+        self._pi_sample = None  # the actor loss's sample, caught by ``critic_action``
 
     @property
     def pretrain_updates(self) -> int:
@@ -107,21 +109,23 @@ class ROT(BaseActorMethod):
             return actor(x, deterministic=True)[0][:, None]
         model = actor.model
         window = x.view(len(x), self.history, self.obs_dim)
-        if hasattr(model, "window_parts") and model.tanh_head:
+        if hasattr(model, "window_parts"):
             shift, pre = model.window_parts(window)
-            return shift + torch.tanh(pre)
+            return shift + model.squash(pre)
         return actor(x, deterministic=True)[0][:, None]
 
     def _demo_nll(self, agent, size: int) -> torch.Tensor:
-        """-log N(a_demo; mu(s_demo), std) over a batch of demo steps' output windows, summed over
-        action dims and window positions."""
+        """-log N(a_demo; mu(s_demo), std) in env-action units over a batch of demo steps' output
+        windows, summed over action dims and window positions."""
         idx = torch.randint(0, len(self.demo_in), (size,), generator=self.generator)
         mean = self._window_means(agent.actor, self.demo_in[idx])
         target = self.demo_act[idx][:, -mean.shape[1]:]
-        if not self.fresh:
-            target = agent.actor.actor_units(target)
+        if self.fresh:
+            error = mean - target
+        else:  # ROT's std is in env-action units, not the scaled head's
+            error = agent.actor.env_delta(mean - agent.actor.actor_units(target))
         std = agent.cfg.fixed_std
-        z = (mean - target) / std
+        z = error / std
         return (0.5 * z.pow(2) + math.log(std) + 0.5 * math.log(2 * math.pi)).sum((-1, -2)).mean()
 
     def pretrain_update(self, agent, batch, generator):
@@ -132,13 +136,20 @@ class ROT(BaseActorMethod):
         agent.actor_optim.step()
         return {"bc_loss": loss.detach()}
 
+    def critic_action(self, actor_out, batch, next_state):
+        if not next_state and actor_out.requires_grad:  # only the actor loss's sample carries a gradient
+            self._pi_sample = actor_out
+        return actor_out
+
     def actor_loss(self, agent, batch, default, log_prob):
         if self.bc_actor is None:
             self.bc_actor = copy.deepcopy(agent.actor).requires_grad_(False)
+        if self._pi_sample is None:
+            raise RuntimeError("rot's Q-filter needs the actor loss's sample: critic_action was not called on it")
         obs, x = batch["obs"], self.actor_input(batch["obs"], batch, next_state=False)
-        with torch.no_grad():  # ROT's filter: actions sampled from each policy, noise clipped
-            a_bc, _ = self.bc_actor(x, self._update_noise, clip_noise=True)
-            a_pi, _ = agent.actor(x, self._update_noise, clip_noise=True)
+        with torch.no_grad():  # ROT's filter: the BC actor's mean against the sample the loss scores
+            a_bc, _ = self.bc_actor(x, deterministic=True)
+            a_pi, self._pi_sample = self._pi_sample.detach(), None
             lam = (agent.q(obs, a_bc).min(0).values > agent.q(obs, a_pi).min(0).values).float().mean()
         self._lambda = lam
         return (1 - lam) * default + self.cfg.bc_weight * lam * self._demo_nll(agent, len(obs))
@@ -170,22 +181,17 @@ class ROT(BaseActorMethod):
                 "demos": self.num_demos, "demo_steps": len(self.demo_in), "bc_window": self.demo_act.shape[1]}
 
     def to(self, device):
-        """The demonstrations the BC term reads, and its filter's noise, on the learner's device."""
+        """The demonstrations the BC term reads on the learner's device."""
         self.demo_in, self.demo_act = self.demo_in.to(device), self.demo_act.to(device)
-        if device.type == "cuda":
-            self._update_noise = torch.Generator(device).manual_seed(int(torch.randint(2**62, (), generator=self.generator)))
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "bc_actor": None if self.bc_actor is None else self.bc_actor.state_dict(),
-                "update_noise": None if self._update_noise is self.generator else self._update_noise.get_state(),
                 "scale": self.rewarder.scale, "trunk_target": None if self.trunk_target is None else
                 self.trunk_target.state_dict(), "refreshed_at": self._refreshed_at, "decisions": self._decisions}
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.rewarder.scale, self._refreshed_at, self._decisions = state["scale"], state["refreshed_at"], state["decisions"]
-        if state.get("update_noise") is not None and self._update_noise is not self.generator:
-            self._update_noise.set_state(state["update_noise"])
         if state["bc_actor"] is not None:
             self.bc_actor = copy.deepcopy(self.agent.actor).requires_grad_(False).to(self.demo_in.device)
             self.bc_actor.load_state_dict(state["bc_actor"])

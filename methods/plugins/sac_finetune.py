@@ -3,8 +3,9 @@ fine-tuning" baseline, ``appendix:sac_bet``; methods_spec section 5).
 
 The actor is ``methods.finetune.BaseActor``: the base network with LoRA adapters where the paper
 puts them (BeT: all attention layers and the regression head's offsets) and a learned
-state-independent log-std, starting exactly at the base on the paper's modified base (``bench
-train-base --set model.tanh_head=True --set model.action_scale=0.5``). The critic is the
+state-independent log-std, starting exactly at the base (the paper's modified base, ``bench
+train-base --set model.tanh_head=True --set model.action_scale=0.5``, or a plain one; a base
+acting with dropout is refused: ``--set base_rollout=eval``). The critic is the
 engine's MLP (``appendix:Q-architecture``) on the raw observation and the actor's action. No
 critic warm-up: the paper tried one, saw the entropy coefficient and the critic loss explode, and
 chose none (``appendix:warmstart``); ``--set sac.critic_warmup=N`` adds it. Bases that act in

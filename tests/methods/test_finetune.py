@@ -1,17 +1,22 @@
 """The fine-tunable base actor (``methods.finetune``) that sac_finetune, rlpd, calql and rot
-share: it starts exactly at the base, LoRA sits where the paper puts it and alone learns, a
-saturated base action still gets a gradient on the modified base, the stored windows are the
-ones the base acted on, and runs resume exactly (real Door env, tiny bases)."""
+share: it starts exactly at the base (a plain head acting past its normalised bounds too, a
+dropout base refused), LoRA sits where the paper puts it and alone learns, a saturated base
+action still gets a gradient, the stored windows are the ones the base acted on, and runs resume
+exactly (real Door env, tiny bases)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
+from methods.base.frozen import load_model, save_checkpoint
+from methods.base.models import get_arch
 from methods.method import EVAL, EVAL_BASE, EXPLORE
+from tasks.dataset import NormStats
 from tasks.errors import BenchError
 from tests.conftest import extended_weights
-from tests.methods.test_online import engine_for
+from tests.methods.test_online import DOOR, engine_for, tiny_base
 from tests.methods.test_rlpd import TANH_BASE, record_door
 
 BET = {"context": 3, "layers": 2, "embed": 16, "heads": 2}
@@ -54,6 +59,62 @@ def test_the_untrained_actor_evaluated_as_the_learned_policy_is_the_base(tmp_pat
     engine.close()
 
 
+def saturated_base(tmp_path, head: str):
+    """A tiny MLP base on demo actions in [-0.5, 0.5] whose head puts dims 0-9 at +1.6 and 10-13
+    at -1.4 of its normalised units (plain head), or tanh-saturates them (modified head): past
+    +-1 there, inside the env's bounds."""
+    model_cls, config_cls = get_arch("mlp")
+    torch.manual_seed(0)
+    model = model_cls(39, 28, config_cls(**(TANH_BASE if head == "modified" else {})))
+    with torch.no_grad():
+        last = model.net[-1]
+        last.weight[:14] *= 0.01
+        last.bias[:10], last.bias[10:14] = (5.0, -5.0) if head == "modified" else (1.6, -1.4)
+    stats = NormStats(np.zeros(39, np.float32), np.ones(39, np.float32), np.zeros(28, np.float32),
+                      np.ones(28, np.float32), np.full(28, -0.5, np.float32), np.full(28, 0.5, np.float32))
+    return save_checkpoint(tmp_path / f"{head}.pt", model, stats, DOOR)
+
+
+@pytest.mark.parametrize("head, method", [("plain", "sac_finetune"), ("plain", "rlpd"), ("plain", "rot"),
+                                          ("modified", "sac_finetune")])
+def test_the_untrained_actor_is_its_base_where_the_base_acts_past_its_normalised_bounds(tmp_path, head, method):
+    dataset, _ = record_door()
+    overrides = ["sac.critic_trunk=8"] if method == "rot" else []
+    engine = engine_for(tmp_path, method, overrides, steps=600, ckpt=saturated_base(tmp_path, head), demos=dataset)
+    with torch.no_grad():
+        raw = engine.method.base.model.predict(torch.zeros(1, 1, 39))[0, 0]
+    assert (raw[:10] > 1.5).all() if head == "plain" else (raw[:10] > 0.999).all()
+    base_metrics, base_actions = recorded_evaluation(engine, EVAL_BASE)
+    mine_metrics, mine_actions = recorded_evaluation(engine, EVAL)
+    assert mine_metrics == base_metrics
+    assert torch.equal(mine_actions, base_actions.clamp(-1, 1))  # step for step, bit for bit
+    engine.close()
+
+
+def test_a_base_acting_with_dropout_is_refused_and_in_eval_mode_it_is_the_actor(tmp_path):
+    dataset, _ = record_door()
+    kwargs = {**BET, **TANH_BASE}  # BeT's dropout: 0.1
+    with pytest.raises(BenchError, match=r"acts with dropout .*--set base_rollout=eval$"):
+        engine_for(tmp_path / "asked", "sac_finetune", ["base_rollout=dropout"], arch="bet", **kwargs)
+    model, stats, _ = load_model(tiny_base(tmp_path, arch="bet", **kwargs), DOOR)
+    prefers = save_checkpoint(tmp_path / "prefers.pt", model, stats, DOOR, rollout_mode="dropout")
+    with pytest.raises(BenchError, match="base_rollout=eval"):  # the checkpoint's own mode, unasked
+        engine_for(tmp_path / "prefers", "rot", ["sac.critic_trunk=8"], arch="bet", ckpt=prefers, demos=dataset)
+    engine = engine_for(tmp_path / "eval", "rot", ["sac.critic_trunk=8", "base_rollout=eval"], steps=600, arch="bet",
+                        ckpt=prefers, demos=dataset)
+    assert engine.method.eval_base.rollout_mode == "eval"
+    base_metrics, base_actions = recorded_evaluation(engine, EVAL_BASE)
+    mine_metrics, mine_actions = recorded_evaluation(engine, EVAL)
+    assert mine_metrics == base_metrics
+    first = engine.eval_env.num_envs * 3  # BeT: floats apart at 1e-6 off torch's fast path (see above)
+    assert torch.allclose(mine_actions[:first], base_actions[:first].clamp(-1, 1), rtol=0, atol=1e-5)
+    engine.close()
+    fresh = engine_for(tmp_path / "fresh", "rlpd", ["base_rollout=dropout", "method.actor=fresh"], arch="bet",
+                       ckpt=prefers, demos=dataset)  # a fresh actor is not the base: a dropout base is fine
+    assert fresh.method.base.rollout_mode == "dropout"
+    fresh.close()
+
+
 def test_lora_sits_on_bets_attention_and_offset_head_starts_at_zero_and_alone_learns(tmp_path):
     engine = engine_for(tmp_path, "sac_finetune", ["method.init_log_std=-2"], arch="bet", **BET, **TANH_BASE)
     actor = engine.agent.actor
@@ -75,7 +136,7 @@ def test_lora_sits_on_bets_attention_and_offset_head_starts_at_zero_and_alone_le
     engine.close()
 
 
-def test_a_saturated_base_action_gets_a_gradient_on_the_modified_base_and_none_on_a_plain_head(tmp_path):
+def test_a_saturated_base_action_gets_a_gradient_on_either_head(tmp_path):
     grads = {}
     for name, kwargs in (("plain", {}), ("tanh", TANH_BASE)):
         engine = engine_for(tmp_path / name, "sac_finetune", arch="mlp", **kwargs)
@@ -91,7 +152,7 @@ def test_a_saturated_base_action_gets_a_gradient_on_the_modified_base_and_none_o
         grads[name] = sum(float(p.grad.abs().sum()) for n, p in actor.named_parameters()
                           if "lora_B" in n and p.grad is not None)
         engine.close()
-    assert grads["plain"] == 0.0  # atanh of the clamped action: no adapter can move it
+    assert grads["plain"] > 0.0  # the part past the clamp is a shift: it passes the gradient
     assert grads["tanh"] > 0.0
 
 

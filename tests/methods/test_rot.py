@@ -1,6 +1,7 @@
 """ROT: the fixed-std actor, the optimal-transport reward against a hand-written Sinkhorn and its
-auto scale on a hand case, the soft Q-filter on sampled actions, and real Door runs (the base
-fine-tuned on rewards from its critic trunk, a fresh actor cloned first, exact resume)."""
+auto scale on a hand case, the soft Q-filter as ROT's code computes it, its noise and BC std in
+env-action units, and real Door runs (the base fine-tuned on rewards from its critic trunk, a
+fresh actor cloned first, exact resume)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import pytest
 import torch
 
 from bench.training import resolve
+from methods.base.frozen import save_checkpoint
+from methods.base.models import get_arch
 from methods.ot_reward import OTRewarder
 from methods.sac import FixedStdActor, SACConfig
-from tasks.dataset import DemoDataset, Episode
+from tasks.dataset import DemoDataset, Episode, NormStats
 from tasks.errors import BenchError
 from tests.conftest import extended_weights
 from tests.methods.test_finetune import BET
@@ -89,28 +92,82 @@ def test_the_auto_scale_makes_the_first_episode_total_10_on_a_hand_case():
     assert out["reward"].tolist() == pytest.approx([-5.0], rel=1e-5)  # the transition into frame 1
 
 
-def test_the_q_filter_compares_sampled_clipped_actions_of_the_bc_and_learned_actors(tmp_path):
+def test_the_q_filter_compares_the_bc_actors_mean_with_the_very_sample_the_actor_loss_scores(tmp_path):
+    # ROT's rule (potil.py, update_actor): lambda = mean 1[min Q(s, mean of pi_BC) > min Q(s, a)],
+    # a the clipped sample whose Q the actor loss maximises
     dataset, _ = record_door()
     engine = rot_engine(tmp_path, dataset, arch="mlp")
     method, agent = engine.method, engine.agent
-    obs = torch.randn(64, 39) * 0.1
+    obs = torch.randn(64, 39, generator=torch.Generator().manual_seed(3)) * 0.1
     batch = {"obs": obs, "window": obs}  # the tiny base: identity normalisation, one-frame window
-    method.actor_loss(agent, batch, torch.tensor(0.0), None)  # the first call freezes pi_BC (the base)
+    generator = torch.Generator().manual_seed(0)
+    agent._actor_update(batch, method, generator, agent.entropy_coef)  # the first update freezes pi_BC (the base)
     with torch.no_grad():
         for name, p in agent.actor.named_parameters():
             if "lora_B" in name:
-                p.add_(torch.randn_like(p) * 0.3)  # move the learned actor away from it
-    default = torch.tensor(-2.0)
-    gen = method.generator.get_state()
-    loss = method.actor_loss(agent, batch, default, None)
-    method.generator.set_state(gen)
+                p.add_(torch.randn(p.shape, generator=generator) * 0.3)  # move the learned actor away from it
+    q, demo_nll, scored, nlls = agent.q, method._demo_nll, [], []
+
+    def spy_q(o, action, target=False, frozen=False):
+        if frozen:  # the actor loss's Q (weights detached): the action it scores
+            scored.append(action.detach().clone())
+        return q(o, action, target=target, frozen=frozen)
+
+    def spy_nll(a, size):
+        nlls.append(demo_nll(a, size))
+        return nlls[-1]
+
+    agent.q, method._demo_nll = spy_q, spy_nll
+    losses = agent._actor_update(batch, method, generator, agent.entropy_coef)
+    agent.q, method._demo_nll = q, demo_nll
+    (a_pi,) = scored
     with torch.no_grad():
-        a_bc, _ = method.bc_actor(obs, method.generator, clip_noise=True)
-        a_pi, _ = agent.actor(obs, method.generator, clip_noise=True)
-        lam = (agent.q(obs, a_bc).min(0).values > agent.q(obs, a_pi).min(0).values).float().mean()
-    nll = method._demo_nll(agent, 64)
+        a_bc = method.bc_actor(obs, deterministic=True)[0]
+        q_bc, q_pi = q(obs, a_bc).min(0).values, q(obs, a_pi).min(0).values
+    lam = (q_bc > q_pi).float().mean()
     assert method._lambda == lam and 0 < lam < 1
-    assert loss.item() == pytest.approx(((1 - lam) * default + 0.03 * lam * nll).item(), rel=1e-6)
+    expected = (1 - lam) * -q_pi.mean() + 0.03 * lam * nlls[0]
+    assert losses["actor_loss"].item() == pytest.approx(expected.item(), rel=1e-5)
+    engine.close()
+
+
+def scaled_base(tmp_path, half: np.ndarray, center: np.ndarray):
+    """A tiny modified MLP base (tanh head, actions x0.5) whose demo action range is ``center +-
+    half`` per dimension, its head zeroed: it acts at ``center``."""
+    model_cls, config_cls = get_arch("mlp")
+    torch.manual_seed(0)
+    model = model_cls(39, 28, config_cls(**TANH_BASE))
+    with torch.no_grad():
+        model.net[-1].weight.zero_()
+        model.net[-1].bias.zero_()
+    stats = NormStats(np.zeros(39, np.float32), np.ones(39, np.float32), np.zeros(28, np.float32),
+                      np.ones(28, np.float32), (center - half).astype(np.float32), (center + half).astype(np.float32))
+    return save_checkpoint(tmp_path / "scaled.pt", model, stats, DOOR)
+
+
+def test_rots_noise_std_and_clip_and_its_bc_std_are_rots_in_env_action_units_on_the_modified_base(tmp_path):
+    dataset, _ = record_door()
+    half, center = np.where(np.arange(28) < 14, 1.0, 0.8), np.where(np.arange(28) < 14, 0.0, 0.2)
+    engine = engine_for(tmp_path, "rot", ["sac.critic_trunk=8"], arch="mlp", ckpt=scaled_base(tmp_path, half, center),
+                        demos=dataset)
+    method, actor = engine.method, engine.agent.actor
+    assert actor.model.action_scale == 0.5
+    x = torch.randn(20000, 39, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        mean = actor.env_action(actor(x, deterministic=True)[0])
+        noise = actor.env_action(actor(x, torch.Generator().manual_seed(1))[0]) - mean
+        clipped = actor.env_action(actor(x, torch.Generator().manual_seed(1), clip_noise=True)[0]) - mean
+    assert torch.allclose(mean, torch.tensor(center, dtype=torch.float32).expand_as(mean))  # inside the bounds
+    np.testing.assert_allclose(noise.std(0).numpy(), 0.1, rtol=0.03)  # ROT's std, every dimension
+    np.testing.assert_allclose(clipped.abs().amax(0).numpy(), 0.3, atol=1e-5)  # and its clip
+    # the BC term: -log N(a_demo; mu, 0.1) of env actions
+    state = method.generator.get_state()
+    nll = method._demo_nll(engine.agent, 32)
+    method.generator.set_state(state)
+    idx = torch.randint(0, len(method.demo_in), (32,), generator=method.generator)
+    mu = torch.tensor(center, dtype=torch.float32).expand(32, 28)  # the zeroed head's env action
+    expected = -torch.distributions.Normal(mu, 0.1).log_prob(method.demo_act[idx][:, -1]).sum(-1).mean()
+    assert nll.item() == pytest.approx(expected.item(), rel=1e-5)
     engine.close()
 
 
