@@ -3,7 +3,8 @@
 One loop for all methods (``Engine.run``). Per decision it asks the method for actions (a chunk
 of env steps for chunked bases; env steps are always counted in simulator steps), steps the
 envs, lets the method record what belongs to s', stores one transition per env (reward summed
-over the chunk and shifted by ``reward_shift``: sparse success {0, 1} becomes {-1, 0};
+over the chunk and shifted by ``reward_shift``: sparse success {0, 1} becomes {-1, 0}; then the
+method's ``reward_transform``, Cal-QL's scale and bias;
 ``terminated`` stops bootstrapping, truncation does not, and ``next_obs`` is the true final
 observation), and after every ``training_freq`` decisions runs ``training_freq * utd`` SAC
 updates once learning starts.
@@ -388,7 +389,7 @@ class Engine:
         self.seconds["collect"] += time.perf_counter() - start
         on_policy = {"episode_end": done.float()} if self.ppo is not None else {}
         return ({"obs": obs0, "next_obs": final_obs, "actor_out": out.actor_out,
-                 "reward": reward + self.cfg.reward_shift, "terminated": terminated.float(),
+                 "reward": method.reward_transform(reward + self.cfg.reward_shift), "terminated": terminated.float(),
                  **out.extras, **extras, **on_policy}, ("next_obs", "terminated", *extras), done, episodes)
 
     def store_transition(self, transition: dict, next_keys: tuple[str, ...], done: torch.Tensor) -> None:
@@ -524,12 +525,12 @@ class Engine:
 
     def _offline_buffer(self, fields: dict[str, int], episodes: list[dict]) -> ReplayBuffer:
         """The method's offline episodes as rows of the online layout (every field, extras too),
-        their rewards shifted and n-step summed alike, plus ``mc_return`` (the 1-step rows'
-        discounted return to go, Cal-QL's calibration bound; only offline-only batches carry
-        it). Not checkpointed: a resumed run rebuilds the same rows."""
+        their rewards shifted, transformed and n-step summed alike, plus ``mc_return`` (the 1-step
+        rows' discounted return to go of the transformed rewards, Cal-QL's calibration bound; only
+        offline-only batches carry it). Not checkpointed: a resumed run rebuilds the same rows."""
         parts = []
         for episode in episodes:
-            reward = episode["reward"] + self.cfg.reward_shift
+            reward = self.method.reward_transform(episode["reward"] + self.cfg.reward_shift)
             episode = {**episode, "reward": reward,
                        "mc_return": mc_returns(reward, episode["terminated"], self.sac.gamma)}
             if self.sac.n_step > 1:

@@ -36,6 +36,7 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``after_decision(next_obs, final_obs, done)`` | after each decision, before it is stored | extras at s' (dict of (N, width)) |
 | ``actor_input(obs, batch, next_state)`` | in every SAC update: the actor's input at s or s' | tensor |
 | ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
+| ``reward_transform(reward)`` | on every stored reward, online and offline, after ``reward_shift`` and before n-step sums and Monte-Carlo returns | the reward the critic learns from (default: unchanged; Cal-QL's scale and bias). Reported success and returns stay the env's |
 | ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
 | ``ppo_weight(rows)`` | PPO only: each rollout row's weight in the policy loss | (n,) tensor, or None for all 1 |
@@ -265,6 +266,10 @@ class Method:
 
     def critic_action(self, actor_out: torch.Tensor, batch: dict, next_state: bool) -> torch.Tensor:
         return actor_out
+
+    def reward_transform(self, reward: torch.Tensor) -> torch.Tensor:
+        """The reward the critic learns from, given the shifted one (``engine.reward_shift``)."""
+        return reward
 
     def critic_loss_extra(self, agent, batch: dict, generator: torch.Generator) -> torch.Tensor | float:
         return 0.0

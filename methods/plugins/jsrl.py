@@ -2,10 +2,13 @@
 
 In each training episode the base acts for the first h decisions, then a fresh full-action SAC
 policy; all transitions go into one buffer. h starts at the mean length of the base's
-successful step-0 evaluation episodes and moves ``step`` decisions back whenever the
-moving-average success of the combined policy (evaluated at h after each reported
-evaluation) is within ``tolerance`` of the best so far. Reported evaluations use the learned
-policy alone (h = 0) and record h.
+successful episodes among ``h0_episodes`` (the paper's ``appendix:baselines``: 100) and moves
+``step`` decisions back whenever the moving-average success of the combined policy (evaluated at
+h after each reported evaluation, ``window`` of them) is within ``tolerance`` of the best so far
+(the JS port's ``JSRLAfterEvalCallback`` rule). Reported evaluations use the learned policy alone
+(h = 0, ``success_once``); each row also has the combined policy's success
+(``jsrl_combined_success``), the h it ran at (``jsrl_combined_h``), the moving average
+(``jsrl_moving_success``) and the h training goes on with (``jsrl_h``).
 """
 
 from __future__ import annotations
@@ -22,19 +25,26 @@ from methods.method import CURRICULUM, EVAL, EVAL_BASE, ActOut, BasePolicyMethod
 class JSRLConfig:
     """Args:
     step: decisions h moves back per curriculum stage (paper: 10).
-    window: evaluations in the moving average of the combined policy's success.
+    window: evaluations in the moving average of the combined policy's success (the JSRL paper
+        averages; the JS port's default of 1 does not). 3: one 50-episode success rate has a
+        standard error of up to 0.07, twice the tolerance (5% of a best of 0.6 is 0.03), so with
+        1 the noise alone decides each move; 3 cuts it by sqrt(3) and still lets h move from the
+        4th evaluation on (a quick run has 10).
     tolerance: relative tolerance to the best moving average for moving on.
     curriculum_episodes: episodes of each combined-policy evaluation (None: as the reported one).
+    h0_episodes: base episodes h0 is measured on (paper: 100): the step-0 evaluation's, plus a
+        base evaluation of this many episodes (same fixed seeds) where it has fewer.
     """
 
     step: int = 10
-    window: int = 1
+    window: int = 3
     tolerance: float = 0.05
     curriculum_episodes: int | None = None
+    h0_episodes: int = 100
 
     def __post_init__(self):
-        if self.step < 1 or self.window < 1 or not 0 <= self.tolerance < 1:
-            raise ValueError("step and window must be >= 1 and tolerance in [0, 1)")
+        if self.step < 1 or self.window < 1 or self.h0_episodes < 1 or not 0 <= self.tolerance < 1:
+            raise ValueError("step, window and h0_episodes must be >= 1 and tolerance in [0, 1)")
 
 
 @register_method
@@ -44,7 +54,7 @@ class JSRL(BasePolicyMethod):
     evaluation_steers_training = True  # the curriculum moves on the evaluations' success
     Config = JSRLConfig
     description = "Jump-Start RL: the base guides the first h steps, a new SAC policy the rest"
-    eval_metrics = ("jsrl_h", "jsrl_combined_success")
+    eval_metrics = ("jsrl_h", "jsrl_combined_h", "jsrl_combined_success")
 
     def __init__(self, cfg: JSRLConfig, ctx):
         super().__init__(cfg, ctx)
@@ -104,13 +114,16 @@ class JSRL(BasePolicyMethod):
 
     def on_eval(self, result, step, evaluate):
         if step == 0:  # the base alone: h0 = mean length of its successful episodes, in decisions
-            lengths = result.successful_lengths()
+            n = self.cfg.h0_episodes
+            episodes = result.episodes if len(result.episodes) >= n else evaluate(EVAL_BASE, n).episodes
+            lengths = [e.length for e in episodes[:n] if e.success_once]
             mean_len = sum(lengths) / len(lengths) if lengths else self.spec.horizon
             self.h = max(0, round(mean_len / self.chunk))
             return {"jsrl_h": self.h}
+        h = self.h
         curriculum = evaluate(CURRICULUM, self.cfg.curriculum_episodes)
         self.successes.append(curriculum.success_once)
-        moved = False
+        moved, m = False, None
         if len(self.successes) == self.successes.maxlen:
             m = sum(self.successes) / len(self.successes)
             if self.best is None:
@@ -119,7 +132,8 @@ class JSRL(BasePolicyMethod):
                 self.h, moved = max(0, self.h - self.cfg.step), True
             if m >= self.best:
                 self.best, self.tolerated = m, m - self.cfg.tolerance * abs(m)
-        return {"jsrl_h": self.h, "jsrl_combined_success": curriculum.success_once, "jsrl_moved": moved}
+        return {"jsrl_h": self.h, "jsrl_combined_h": h, "jsrl_combined_success": curriculum.success_once,
+                "jsrl_moving_success": m, "jsrl_moved": moved}
 
     def train_metrics(self):
         return {"jsrl_h": float(self.horizon)}

@@ -1,9 +1,11 @@
-"""Cal-QL: Monte-Carlo returns of the demos, the calibrated conservative term by hand, the
-max backup, and the offline phase on the real Door env (resumed exactly)."""
+"""Cal-QL: Monte-Carlo returns of the demos, its scaled reward (x10 + 5) online and offline and
+the returns of it, the calibrated conservative term by hand, the max backup, the entropy
+coefficient's handoff, and the offline phase on the real Door env (resumed exactly)."""
 
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 import torch
@@ -71,6 +73,80 @@ def test_the_conservative_term_by_hand_and_only_on_offline_batches(tmp_path):
     engine.close()
 
 
+def test_the_critic_learns_the_scaled_reward_online_and_offline_and_g_is_its_return(tmp_path):
+    """r' = 10 r + 5 on the shifted {-1, 0} reward (the official Adroit script's scale and bias, in
+    its order): {-5, 5} in the demo rows and in the online transitions; G sums r' with gamma, a
+    failed demo's G is r' / (1 - gamma); the env's success and returns are untouched."""
+    dataset, _ = record_door()
+    engine = calql_engine(tmp_path, dataset)
+    gamma, method = engine.sac.gamma, engine.method
+    data = engine.offline.data
+    row = 0
+    for episode in method.offline_transitions():  # the rows in the offline buffer's order
+        success, length = bool(episode["terminated"][-1]), len(episode["reward"])
+        scaled = [10 * (float(r) - 1) + 5 for r in episode["reward"]]  # shift, then scale and bias
+        assert data["reward"][row:row + length].tolist() == scaled
+        if success:
+            want = [sum(gamma ** (k - t) * scaled[k] for k in range(t, length)) for t in range(length)]
+        else:
+            want = [-5 / (1 - gamma)] * length  # -166.7, not the {-1, 0} reward's -33.3
+        assert data["mc_return"][row:row + length].tolist() == pytest.approx(want, rel=1e-5)
+        row += length
+    assert row == len(engine.offline) and sorted(data["reward"].unique().tolist()) == [-5.0, 5.0]
+    engine.obs = engine.env.reset()
+    transition, _, _, episodes = engine.collect()  # the first online decision: no success yet
+    assert transition["reward"].tolist() == [-5.0, -5.0] and not episodes
+    method.cfg.reward_scale, method.cfg.reward_bias = 1.0, 0.0  # the shared reward
+    assert method.reward_transform(torch.tensor([-1.0, 0.0])).tolist() == [-1.0, 0.0]
+    engine.close()
+
+
+def test_the_calibrated_values_are_max_of_q_and_the_return_of_the_scaled_reward(tmp_path):
+    """On the successful demo's last three rows (r' = -5, -5, 5): Q_cal = max(Q, G) for pi(s)'s
+    and pi(s')'s actions, G = [-5 - 5 g + 5 g^2, -5 + 5 g, 5] (with the {-1, 0} reward it would
+    be [-1 - g, -1, 0], and the bound of the last row 0 instead of 5)."""
+    dataset, _ = record_door()
+    engine = calql_engine(tmp_path, dataset)
+    method, agent, g, n = engine.method, engine.agent, engine.sac.gamma, 3
+    episodes = method.offline_transitions()
+    k = next(i for i, e in enumerate(episodes) if e["terminated"][-1] > 0)
+    end = sum(len(e["reward"]) for e in episodes[:k + 1])
+    batch = {key: value[end - 3:end] for key, value in engine.offline.data.items()}
+    bound = torch.tensor([-5 - 5 * g + 5 * g ** 2, -5 + 5 * g, 5.0]).repeat_interleave(n)
+    _, q_there, _, q_here, _ = method.conservative_values(agent, batch, torch.Generator().manual_seed(7))
+    ref = torch.Generator().manual_seed(7)  # the same draws: pi(s) first, then pi(s')
+    rep = {key: value.repeat_interleave(n, 0) for key, value in batch.items()}
+    with torch.no_grad():
+        raw_here = agent.q(rep["obs"], agent.actor(rep["window"], ref)[0])
+        raw_there = agent.q(rep["obs"], agent.actor(rep["window_next"], ref)[0])
+    assert torch.allclose(q_here, torch.maximum(raw_here, bound), atol=1e-6)
+    assert torch.allclose(q_there, torch.maximum(raw_there, bound), atol=1e-6)
+    assert (raw_here < bound).any() and (raw_here > bound).any()  # the bound binds on some values only
+    engine.close()
+
+
+def test_the_entropy_coefficient_is_tuned_offline_and_handed_on_with_its_optimiser(tmp_path):
+    """As the official code: one coefficient, auto-tuned toward -|A| in the offline phase, carried
+    with its Adam state into the online phase, and backed up into no TD target."""
+    config = resolve(DOOR, "calql", "mlp", overrides=TINY)
+    assert config.sac.autotune and not config.sac.entropy_backup
+    dataset, _ = record_door()
+    engine = calql_engine(tmp_path, dataset, steps=400)
+    agent, method = engine.agent, engine.method
+    assert agent.target_entropy == -28.0  # -|A| on Door
+    start = float(agent.log_entropy_coef.detach())
+    engine.obs, engine._wall_start = engine.env.reset(), time.perf_counter()  # as run() sets them
+    engine.pretrain()
+    handed = float(agent.log_entropy_coef.detach())
+    state = agent.entropy_optim.state[agent.log_entropy_coef]
+    assert handed != start and int(state["step"]) == 24
+    batch = engine.offline.sample(8, torch.Generator().manual_seed(0))
+    agent.update({k: v for k, v in batch.items() if k != "mc_return"}, method, torch.Generator().manual_seed(1))
+    assert int(agent.entropy_optim.state[agent.log_entropy_coef]["step"]) == 25  # the same optimiser goes on
+    assert abs(float(agent.log_entropy_coef.detach()) - handed) < 10 * config.sac.critic_lr
+    engine.close()
+
+
 def test_the_max_backup_takes_the_best_of_k_sampled_next_actions():
     torch.manual_seed(0)
     agent = SACAgent(SACConfig(hidden=(8,), gamma=0.9, entropy_backup=False, target_samples=4, log_std_min=-1.0),
@@ -111,7 +187,7 @@ def test_the_offline_phase_runs_first_is_evaluated_at_step_0_and_is_not_repeated
 def test_the_offline_target_is_cqls_max_backup_and_the_online_one_sacs(tmp_path):
     dataset, _ = record_door()
     config = resolve(DOOR, "calql", "mlp", overrides=TINY)
-    assert config.sac.target_samples == 1 and config.sac.entropy_backup  # online: plain SAC
+    assert config.sac.target_samples == 1 and not config.sac.entropy_backup  # online: SAC's, no entropy backup
     engine = calql_engine(tmp_path, dataset)
     agent, method, seen = engine.agent, engine.method, []
     plain_target = agent.sac_target
@@ -125,7 +201,7 @@ def test_the_offline_target_is_cqls_max_backup_and_the_online_one_sacs(tmp_path)
     method.pretrain_update(agent, batch, torch.Generator().manual_seed(1))
     online = {k: v for k, v in batch.items() if k != "mc_return"}
     agent.update(online, method, torch.Generator().manual_seed(1))  # as the engine's online rounds call it
-    assert seen == [(10, False), (None, None)]  # None: the config's, 1 sample with the entropy backup
+    assert seen == [(10, False), (None, None)]  # None: the config's, 1 sample without the entropy backup
     engine.close()
 
 

@@ -210,12 +210,12 @@ def test_residual_rl_jsrl_and_base_run(tmp_path):
     engine.run()
     engine.close()
 
-    engine = engine_for(tmp_path / "j", "jsrl", ["method.step=50"])
+    engine = engine_for(tmp_path / "j", "jsrl", ["method.step=50", "method.h0_episodes=3"])
     engine.run()
     rows = read_csv(tmp_path / "j" / "run" / "eval.csv")
     assert rows[0]["policy"] == "base" and rows[1]["policy"] == "learned"
     assert int(rows[0]["jsrl_h"]) == 300  # no successful base episode: h0 is the horizon
-    assert "jsrl_combined_success" in rows[1]
+    assert rows[1]["jsrl_combined_success"] != "" and int(rows[1]["jsrl_combined_h"]) == 300
     # guided decisions execute the base's action
     m = engine.method
     m.t[:] = 0
