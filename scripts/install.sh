@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets up a fresh Debian/Ubuntu machine for bench: system packages (Vulkan driver for
 # ManiSkill3 on CPU, EGL for MuJoCo's offscreen frames), a virtualenv in .venv, torch (the
-# CPU build when one is on disk) and the project with its dev tools. Safe to run again.
+# CPU build when one is on disk), the locked dependencies (requirements.lock) and the project with
+# its dev tools. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -39,5 +40,12 @@ if [ "${BENCH_SKIP_APT:-0}" != 1 ]; then install_system_packages; fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # torch first and pinned: a bare or open-ended torch requirement can pull a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q "torch==${BENCH_TORCH_VERSION:-2.13.0}"
-"$VENV/bin/python" -m pip install -q -e ".[dev]"
+# Everything else from the lock (exact versions and their hashes: a study's runs all see the same
+# physics); scripts/lock.sh regenerates it. BENCH_UNLOCKED=1 takes pyproject.toml's ranges instead.
+if [ "${BENCH_UNLOCKED:-0}" = 1 ]; then
+  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+else
+  "$VENV/bin/python" -m pip install -q --require-hashes -r requirements.lock
+  "$VENV/bin/python" -m pip install -q --no-deps -e .
+fi
 echo "install.sh: ready ($VENV/bin/bench)"
