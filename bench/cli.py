@@ -437,6 +437,7 @@ def cmd_table(args) -> int:
         render_timing,
         summary,
         timing,
+        version_warning,
     )
 
     if not 0 < args.threshold <= 1:
@@ -454,6 +455,9 @@ def cmd_table(args) -> int:
         if len(found) > 1 and args.format == "markdown":
             print(f"\n## {sweep}\n")
         table = load_results(sweep, include_unfinished=not args.done)
+        mixed = version_warning(table, sweep)
+        if mixed:
+            print(mixed, file=sys.stderr)
         for n, view in enumerate(per_sweep):
             if n:
                 print()

@@ -11,14 +11,15 @@ the final policies that ``bench smoothness`` rolls out.
 
 from __future__ import annotations
 
+import importlib.metadata
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-
 from bench import rundir
+from bench.results import VERSIONED, version_mix
 from bench.training import cpu_model, cpu_signature, file_sha256, stored_overrides, train_online
 from tasks.errors import BenchError
 
@@ -41,17 +42,40 @@ class Reproduction:
     kept_checkpoints: bool = False
 
 
-def _machine_warnings(provenance: dict) -> list[str]:
-    """Where this machine is not the run's: the floats may then differ in the last digits."""
-    warnings = []
+def _cpu_warnings(provenance: dict) -> list[str]:
+    """Where this machine's CPU is not the run's: the floats may then differ in the last digits."""
     recorded = provenance.get("cpu_signature")
     here = cpu_signature() if recorded else cpu_model()
     if (recorded or provenance.get("cpu")) != here:
-        warnings.append(f"the run's CPU was {recorded or provenance.get('cpu')}, this one is {here}")
-    torch_version = (provenance.get("packages") or {}).get("torch")
-    if torch_version != torch.__version__:
-        warnings.append(f"the run's torch was {torch_version}, this one is {torch.__version__}")
-    return warnings
+        return [f"the run's CPU was {recorded or provenance.get('cpu')}, this one is {here}"]
+    return []
+
+
+def installed_versions() -> dict[str, str | None]:
+    """This machine's versions of ``VERSIONED``, as a run records them (None: not installed)."""
+    versions = {}
+    for name in VERSIONED:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def version_difference(packages: dict | None) -> str | None:
+    """The packages (of ``VERSIONED``) whose version the run recorded differs from this
+    machine's, with both versions, as one clause; None where they agree or it recorded none."""
+    mix = version_mix([packages, installed_versions()])
+    if not mix:
+        return None
+    return (" and ".join(f"{name} {v[0]}" for name, v in mix.items()) + ", this machine has "
+            + " and ".join(f"{name} {v[1]}" for name, v in mix.items()))
+
+
+def _machine_warnings(provenance: dict) -> list[str]:
+    """Where this machine is not the run's (CPU, package versions): its numbers may differ."""
+    versions = version_difference(provenance.get("packages"))
+    return _cpu_warnings(provenance) + ([f"the run was made with {versions}"] if versions else [])
 
 
 def _base_checkpoint(info: dict, stored: dict, elsewhere: str | Path | None = None) -> str | None:
@@ -96,9 +120,11 @@ def _first_difference(stored: list, rerun: list, what: str) -> str | None:
 
 def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = False,
               base_checkpoint: str | Path | None = None, scratch: Path | None = None,
-              progress: bool = True) -> Reproduction:
+              progress: bool = True, warn=print) -> Reproduction:
     """Rerun the finished run in ``run_dir`` (its first ``steps`` env steps, or all) and compare;
-    ``base_checkpoint``: a copy of its base at another path than the recorded one."""
+    ``base_checkpoint``: a copy of its base at another path than the recorded one. Where the run
+    was made with other package versions than this machine's, ``warn`` says so in one line
+    first (a rerun may take hours)."""
     run_dir = Path(run_dir)
     state = rundir.inspect(run_dir)
     if state.status != "done":
@@ -112,6 +138,10 @@ def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = 
     if keep_checkpoints and steps != total:
         raise BenchError("--keep-checkpoints needs the whole run (its final checkpoint): leave out --steps")
     base_checkpoint = _base_checkpoint(info, stored, base_checkpoint)
+    versions = version_difference((info.get("provenance") or {}).get("packages"))
+    if versions:
+        warn(f"bench reproduce: {run_dir} was made with {versions}; the comparison may differ for that alone",
+             file=sys.stderr)
     plugins = [p["path"] if isinstance(p, dict) else p for p in info.get("plugins") or []]
     own_scratch = scratch is None
     scratch = Path(tempfile.mkdtemp(prefix="bench-reproduce-")) if own_scratch else Path(scratch)
@@ -137,7 +167,7 @@ def reproduce(run_dir: Path, steps: int | None = None, keep_checkpoints: bool = 
                       or _first_difference(train, rerun_train, "training log"))
         result = Reproduction(run_dir, steps, total, len(evals), len(train), difference,
                               float(evals[-1]["success_once"]) if evals else None,
-                              _machine_warnings(info.get("provenance") or {}))
+                              _cpu_warnings(info.get("provenance") or {}))  # versions: said above
         if keep_checkpoints and difference is None:
             result.kept_checkpoints = _keep(rerun_dir, run_dir)
         return result

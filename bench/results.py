@@ -47,6 +47,25 @@ def variant_order(variant: str) -> tuple:
 
 RUN_COLUMNS = ["task", "method", "variant", "seed", "status", "error", "evals", "last_step", "run_dir"]
 
+# Packages whose version changes a run's numbers (physics, kernels): runs made with different
+# ones are not the same experiment, though their configs agree.
+VERSIONED = ("torch", "mujoco", "mani-skill", "gymnasium-robotics")
+UNRECORDED = "unrecorded"
+
+
+def version_mix(records: list[dict | None]) -> dict[str, list[str]]:
+    """The packages of ``VERSIONED`` that ``records`` (each a run's recorded package versions,
+    run.json's ``provenance.packages``; None for a run that records none) hold in more than one
+    version: for each, every record's version in order, ``"unrecorded"`` where a record lacks
+    it and ``"not installed"`` where the run had none. Unrecorded is not a second version."""
+    mix = {}
+    for name in VERSIONED:
+        versions = [UNRECORDED if not record or name not in record else record[name] or "not installed"
+                    for record in records]
+        if len(set(versions) - {UNRECORDED}) > 1:
+            mix[name] = versions
+    return mix
+
 def _section_defaults(method: str | None) -> dict[str, dict]:
     """Each config section's current defaults, JSON-normalised (a stored run lacks the options
     added after it ran, which is the same as their defaults)."""
@@ -103,7 +122,8 @@ def scan_runs(root: str | Path) -> list[tuple[dict, list[dict]]]:
                       "variant": run_dir.parent.name, "seed": info.get("seed", identity[3]),
                       "status": state.status, "error": state.error, "evals": len(evals),
                       "last_step": int(float(evals[-1]["env_step"])) if evals else None,
-                      "run_dir": str(run_dir), "config": config_hash(state.config)}, evals))
+                      "run_dir": str(run_dir), "config": config_hash(state.config),
+                      "packages": (info.get("provenance") or {}).get("packages")}, evals))
     seen = {Path(row["run_dir"]) for row, _ in runs}
     try:
         manifest = rundir.read_sweep(root)["runs"]
@@ -115,7 +135,7 @@ def scan_runs(root: str | Path) -> list[tuple[dict, list[dict]]]:
         if run_dir not in seen:
             runs.append(({"task": entry["task"], "method": entry["method"], "variant": entry["variant"],
                           "seed": entry["seed"], "status": "pending", "error": None, "evals": 0, "last_step": None,
-                          "run_dir": str(run_dir), "config": None}, []))
+                          "run_dir": str(run_dir), "config": None, "packages": None}, []))
     return _split_configs(runs)
 
 
@@ -166,14 +186,15 @@ def run_table(root: str | Path) -> pd.DataFrame:
 
 def load_results(root: str | Path, include_unfinished: bool = True, warn=print) -> pd.DataFrame:
     """The tidy table: one row per run x evaluation step x metric. Damaged runs are left out,
-    each named with its reason (``bench status`` lists them; rerunning the sweep repairs them)."""
+    each named with its reason (``bench status`` lists them; rerunning the sweep repairs them).
+    ``table.attrs["version_mix"]``: ``version_mix`` of the runs it pools."""
     from methods.method import all_eval_metrics
 
     runs = scan_runs(root)
     if not runs:
         raise BenchError(f"no runs under {root} (expected run directories with run.json)")
     keep = set(METRICS) | set(all_eval_metrics())
-    records = []
+    records, packages = [], []
     for run, evals in runs:
         if run["status"] == "damaged":
             warn(f"warning: left out damaged run {run['error']}", file=sys.stderr)
@@ -181,6 +202,8 @@ def load_results(root: str | Path, include_unfinished: bool = True, warn=print) 
         if not include_unfinished and run["status"] != "done":
             continue
         identity = tuple(run[k] for k in KEYS) + (run["status"],)
+        if evals:
+            packages.append(run["packages"])
         for row in evals:
             step = int(float(row["env_step"]))
             records += [identity + (step, m, v) for m, v in row.items() if m in keep and v != ""]
@@ -188,6 +211,7 @@ def load_results(root: str | Path, include_unfinished: bool = True, warn=print) 
         raise BenchError(f"no evaluations yet under {root}: runs exist but none has evaluated")
     table = pd.DataFrame.from_records(records, columns=KEYS + ["status", "env_step", "metric", "value"])
     table["value"] = pd.to_numeric(table["value"], errors="coerce")
+    table.attrs["version_mix"] = version_mix(packages)  # small: pandas copies attrs along
     return table
 
 
