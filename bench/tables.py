@@ -5,13 +5,15 @@ markdown, LaTeX, CSV or JSON."""
 from __future__ import annotations
 
 import json
+import re
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from bench import rundir
-from bench.results import align, variant_order
+from bench.results import UNRECORDED, align, variant_order
 from tasks.errors import BenchError
 
 FORMATS = ("markdown", "latex", "csv", "json")
@@ -36,13 +38,43 @@ def summary(table: pd.DataFrame, metric: str = "success_once", threshold: float 
         reach = [steps[np.argmax(v >= threshold)] if (v >= threshold).any() else np.nan for v in values]
         rows.append({"task": task, "method": method, "variant": variant, "seeds": len(values),
                      "base": float(values[:, 0].mean()), "final_mean": float(final.mean()),
-                     "final_std": float(final.std()), "best": float(values.max(1).mean()),
+                     # the sample std (ddof 1, as rliable users expect); one seed has none
+                     "final_std": float(final.std(ddof=1)) if len(final) > 1 else float("nan"),
+                     "best": float(values.max(1).mean()),
                      "auc": float(auc.mean()), f"steps_to_{threshold:g}": float(np.nanmedian(reach))
                      if not np.isnan(reach).all() else None,
                      "reached": int(np.sum(~np.isnan(reach))), "last_step": int(steps[-1]),
-                     "final_of": min(last, values.shape[1])})
+                     "final_of": min(last, values.shape[1]), "slope_per_10k": _late_slope(steps, values)})
     rows.sort(key=lambda r: (r["task"], r["method"], variant_order(r["variant"])))
     return pd.DataFrame(rows)
+
+
+def version_warning(table: pd.DataFrame, root) -> str | None:
+    """One line where the runs ``table`` pools (``load_results``) were made with different
+    versions of a package that changes the numbers, each version with its run count; None
+    where they agree."""
+    parts = []
+    for name, versions in (table.attrs.get("version_mix") or {}).items():
+        counts = sorted(Counter(versions).items(), key=lambda item: _version_key(item[0]))
+        parts.append(f"{name} versions (" + ", ".join(f"{v}: {n} run{'s' * (n != 1)}" for v, n in counts) + ")")
+    if not parts:
+        return None
+    return (f"bench table: {root} pools runs made with different {' and '.join(parts)}; "
+            "compare within one version or rerun")
+
+
+def _version_key(version: str) -> tuple:
+    """4.2.0 before 4.10.0; "unrecorded" and "not installed" last."""
+    pieces = tuple((int(p), "") if p.isdigit() else (-1, p) for p in re.split(r"(\d+)", version) if p)
+    return (version in (UNRECORDED, "not installed"), pieces)
+
+
+def _late_slope(steps: np.ndarray, values: np.ndarray, points: int = 3) -> float:
+    """Least-squares slope of the seed-mean curve over its last ``points`` evaluations, in success
+    per 10k env steps: near 0 where the curve has flattened at the budget (NaN: too few points)."""
+    if len(steps) < points:
+        return float("nan")
+    return float(np.polyfit(steps[-points:], values[:, -points:].mean(0), 1)[0] * 10_000)
 
 
 def curves(table: pd.DataFrame, metric: str = "success_once", warn=print) -> pd.DataFrame:
@@ -71,7 +103,7 @@ def render_curves(frame: pd.DataFrame, fmt: str) -> str:
 
 def final_label(frame: pd.DataFrame) -> str:
     last = int(frame.final_of.max()) if len(frame) else 1
-    return "base -> final" if last == 1 else f"base -> mean of last {last}"
+    return "base -> final ± sd" if last == 1 else f"base -> mean of last {last} ± sd"
 
 
 def json_records(frame: pd.DataFrame) -> list[dict]:
@@ -103,7 +135,9 @@ def render(frame: pd.DataFrame, fmt: str, threshold: float = 0.8) -> str:
     reach = f"steps_to_{threshold:g}"
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant,
-        final_label(frame): [f"{b:.2f} -> {m:.2f} ± {s:.2f}" for b, m, s in zip(frame.base, frame.final_mean, frame.final_std)],
+        final_label(frame): [f"{b:.2f} -> {m:.2f} ± {s:.2f}" if s == s else f"{b:.2f} -> {m:.2f}"
+                             for b, m, s in zip(frame.base, frame.final_mean, frame.final_std)],
+        "slope / 10k": [f"{v:+.3f}" if v == v else "-" for v in frame.slope_per_10k],
         "n": frame.seeds, "best": frame.best.map("{:.2f}".format), "AUC": frame.auc.map("{:.2f}".format),
         f"steps to {threshold:g}": [f"{v:,.0f} ({r}/{n})" if v == v and v is not None else f"never (0/{n})"
                                     for v, r, n in zip(frame[reach], frame.reached, frame.seeds)],

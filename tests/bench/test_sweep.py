@@ -147,7 +147,9 @@ def test_tables_contain_the_known_numbers(tmp_path):
     row = frame[(frame.task == "adroit/Door") & (frame.method == "residual_rl")].iloc[0]
     finals = [curves[("adroit/Door", "residual_rl", s)][-1] for s in range(3)]
     assert row.seeds == 3 and row.base == pytest.approx(0.4)
-    assert row.final_mean == pytest.approx(np.mean(finals)) and row.final_std == pytest.approx(np.std(finals))
+    assert row.final_mean == pytest.approx(np.mean(finals)) and row.final_std == pytest.approx(np.std(finals, ddof=1))
+    mean_curve = np.mean([curves[("adroit/Door", "residual_rl", s)] for s in range(3)], 0)
+    assert row.slope_per_10k == pytest.approx(np.polyfit([100, 200, 300], mean_curve[-3:], 1)[0] * 10_000)
     assert row.best == pytest.approx(np.mean(finals))
     expected_auc = np.mean([np.trapz(curves[("adroit/Door", "residual_rl", s)], [0, 100, 200, 300]) / 300
                             for s in range(3)])
@@ -166,7 +168,7 @@ def test_the_final_value_can_be_the_mean_of_the_last_evaluations(tmp_path):
     frame = summary(load_results(tmp_path), last=2)
     row = frame[(frame.task == "adroit/Door") & (frame.method == "residual_rl")].iloc[0]
     lasts = [np.mean(curves[("adroit/Door", "residual_rl", s)][-2:]) for s in range(3)]
-    assert row.final_mean == pytest.approx(np.mean(lasts)) and row.final_std == pytest.approx(np.std(lasts))
+    assert row.final_mean == pytest.approx(np.mean(lasts)) and row.final_std == pytest.approx(np.std(lasts, ddof=1))
     assert "base -> mean of last 2" in render(frame, "markdown").splitlines()[0]
     assert summary(load_results(tmp_path), last=99).iloc[0].final_of == 4  # at most every evaluation
     with pytest.raises(BenchError, match="--last"):
