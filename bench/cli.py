@@ -261,6 +261,16 @@ def cmd_run(args) -> int:
     for spec in {(s.task, s.method, s.base, s.overrides): s for s in specs}.values():
         resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
     jobs = _jobs(args.jobs) if args.executor == "local" else None
+    if args.dry_run:
+        return _dry_run(args, specs, skipped, out)
+    if args.plugin:  # done runs are skipped without a word unless their plugin file changed
+        from bench.sweep import plan
+
+        changed = [r for r in plan(specs, out) if r["state"].startswith("done, but ")]
+        if changed:
+            print(f"note: {len(changed)} done runs keep the results of an older --plugin file "
+                  f"({changed[0]['state'].removeprefix('done, but ')}): give another --out to run the edited "
+                  "file (`bench train ... --force` redoes one run)", file=sys.stderr)
     # every run ever asked for in OUT (bench status counts the pending)
     rundir.write_sweep(out, sys.argv[1:], skipped, [s.manifest_entry(out) for s in specs])
     base_ckpts = _prepare_bases(specs, _task_paths(args.base_ckpt, "--base-ckpt"))
@@ -284,6 +294,25 @@ def cmd_run(args) -> int:
     else:
         print(f"results in {out}: `bench plot {out}` and `bench table {out}`")
     return 1 if failed else 0
+
+
+def _dry_run(args, specs, skipped, out) -> int:
+    """``bench run --dry-run``: the sweep's runs and what each would do; nothing is written or trained."""
+    from bench.sweep import plan
+
+    rows = plan(specs, out)
+    if args.json:
+        _emit_json({"out": str(out), "dry_run": True, "runs": rows, "skipped": [t for t, _ in skipped]})
+        return 0
+    header = ["task", "method", "variant", "seed", "state", "run directory"]
+    cells = [[r["task"], r["method"], r["variant"], str(r["seed"]), r["state"], r["run_dir"]] for r in rows]
+    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(header)] if cells else []
+    for row in [header, *cells] if cells else []:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    done = sum(r["state"].startswith("done") and "extends" not in r["state"] for r in rows)
+    print(f"dry run: {len(rows)} runs, {done} done already, {len(rows) - done} to run; nothing was trained "
+          "(leave out --dry-run to run them)")
+    return 0
 
 
 def _jobs(jobs: int | None) -> int:
@@ -401,22 +430,57 @@ def cmd_config(args) -> int:
     return 0
 
 
+def _result_roots(root: str) -> tuple[list, set]:
+    """The sweeps under ``root`` (``results.sweeps``) and, beside them, each folder of runs in no
+    sweep (``bench quickstart``'s, ``bench train``'s): what a reader expects ``bench plot
+    results/`` to show. Returns (roots, those of them that are in no sweep)."""
+    from pathlib import Path
+
+    from bench import rundir
+    from bench.results import sweeps
+
+    found = sweeps(root)
+    if found == [Path(root)]:  # a sweep itself, or no sweep at all: every run under it
+        return found, set()
+    loose, odd = set(), []
+    for run_dir in rundir.find_runs(root):
+        if any(s in run_dir.parents for s in found):
+            continue
+        info = rundir.inspect(run_dir).info
+        folder = rundir.layout_root(run_dir, info.get("task"))
+        # a folder holding a sweep below it would draw that sweep's runs a second time
+        if folder is None or Path(root) not in folder.parents or any(folder in s.parents for s in found):
+            odd.append(run_dir)
+        else:
+            loose.add(folder)
+    if odd:
+        print(f"note: {len(odd)} runs under {root} are in no sweep nor in a folder of runs (e.g. {odd[0]}), "
+              f"so they are left out: `bench plot DIR` / `bench table DIR` on their folder draws them", file=sys.stderr)
+    return sorted([*found, *loose]), loose
+
+
 def cmd_plot(args) -> int:
     from pathlib import Path
 
     from bench.plots import make_figures
-    from bench.results import load_results, sweeps
+    from bench.results import load_results
 
-    found = sweeps(args.results)
+    found, loose = _result_roots(args.results)
     paths = []
     for sweep in found:  # a root of several sweeps: each plotted as itself, into its own figures folder
         if len(found) > 1:
-            print(f"== {sweep} ==", file=sys.stderr)
+            print(f"== {sweep}{' (runs in no sweep)' if sweep in loose else ''} ==", file=sys.stderr)
         out = Path(args.out) / sweep.relative_to(args.results) if args.out and len(found) > 1 else \
             Path(args.out) if args.out else sweep / "figures"
-        paths += make_figures(load_results(sweep, include_unfinished=not args.done), out, cache_dir=sweep / ".cache",
-                              metric=args.metric,
-                              reps=args.reps, reference=args.reference)
+        try:
+            table = load_results(sweep, include_unfinished=not args.done)
+        except BenchError as error:
+            if sweep not in loose:
+                raise
+            print(f"skipped {sweep}: {error}", file=sys.stderr)  # a bench train still at step 0, say
+            continue
+        paths += make_figures(table, out, cache_dir=sweep / ".cache", metric=args.metric, reps=args.reps,
+                              reference=args.reference)
     if args.json:
         _emit_json({"figures": [str(p) for p in paths]})
     else:
@@ -427,7 +491,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_table(args) -> int:
-    from bench.results import load_results, sweeps
+    from bench.results import load_results
     from bench.tables import (
         curves,
         intervals,
@@ -447,7 +511,7 @@ def cmd_table(args) -> int:
         raise BenchError(f"--format {args.format} holds one table: give one of --{', --'.join(views)} "
                          "(--format markdown prints each in turn)")
     per_sweep = [v for v in views if v != "timing"] or ([] if views else ["summary"])
-    found = sweeps(args.results) if per_sweep else []
+    found = _result_roots(args.results)[0] if per_sweep else []
     if len(found) > 1 and args.format != "markdown":
         raise BenchError(f"{args.results} holds {len(found)} sweeps ({', '.join(str(f) for f in found)}): "
                          f"name one for --format {args.format}, or use --format markdown (a section each)")
@@ -611,7 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", default="bet", choices=base_archs, help="base architecture for methods that use one (default bet)")
     p.add_argument("--profile", default="quick", choices=profiles)
     p.add_argument("--ablation", default=None, help="an ablation family a method declares: " + ", ".join(
-        f"{family} ({', '.join(names)})" for family, names in sorted(ablations.items())))
+        f"{family} ({', '.join(names)})" for family, names in sorted(ablations.items()))
+        + " (with --plugin FILE.py, that file's families are listed too)")
     p.add_argument("--variant", default=None, metavar="NAME",
                    help="name what --set changes (runs go to BASE-NAME, beside the unchanged ones)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (overrides the profile)")
@@ -636,6 +701,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--account", default=None)
     p.add_argument("--qos", default=None)
     p.add_argument("--wait", action="store_true", help="slurm: block until the jobs finish")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the sweep's runs (task, method, variant, seed, state, directory) and exit; "
+                        "nothing is written or trained")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_run)
 
@@ -719,7 +787,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _plugin_files(argv: list[str]) -> list[str]:
+    """The ``--plugin`` files named in ``argv``, found before parsing so that ``--help`` lists
+    the methods and ablation families they register (the parser is built from the registry)."""
+    files = []
+    for i, arg in enumerate(argv):
+        if arg == "--plugin" and i + 1 < len(argv):
+            files.append(argv[i + 1])
+        elif arg.startswith("--plugin="):
+            files.append(arg.split("=", 1)[1])
+    return files
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        from methods.method import load_plugin
+
+        with contextlib.redirect_stdout(sys.stderr):  # what a plugin prints must not break --json
+            for path in _plugin_files(argv):
+                load_plugin(path)
+    except BenchError as error:
+        print(f"bench: error: {error}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

@@ -95,6 +95,8 @@ def _base_checkpoint(info: dict, stored: dict, elsewhere: str | Path | None = No
 
 
 def _train_rows(path: Path, upto: int) -> list[tuple]:
+    if not path.exists():  # a run (or rerun) shorter than engine.log_every logs no row
+        return []
     return [(r["env_step"], r["key"], r["value"]) for r in rundir.read_csv_rows(path, rundir.TRAIN_COLUMNS)
             if int(float(r["env_step"])) <= upto and r["key"] != "sps" and not r["key"].endswith("_seconds")]
 

@@ -65,6 +65,19 @@ def run_path(out: str | Path, task: str, method: str, variant: str, seed: int) -
     return Path(out) / task / method / variant / f"seed={seed}"
 
 
+def layout_root(run_dir: Path, task: str | None) -> Path | None:
+    """The OUT of ``run_path`` that ``run_dir`` sits in (its sweep's folder, or a folder of
+    ``bench train`` runs), or None where the path does not follow the layout."""
+    run_dir = Path(run_dir)
+    task_parts = tuple(task.split("/")) if task else None
+    depth = 3 + (len(task_parts) if task_parts else 2)  # the task's parts, METHOD, VARIANT, seed=K
+    if not run_dir.name.startswith("seed=") or len(run_dir.parts) <= depth:
+        return None
+    if task_parts and run_dir.parts[-depth:-3] != task_parts:
+        return None
+    return run_dir.parents[depth - 1]
+
+
 # ---- writing ----------------------------------------------------------------------------------
 
 class WriteFailed(EnvironmentProblem):

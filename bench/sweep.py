@@ -177,3 +177,19 @@ def _split_overrides(overrides: list[str], methods: list[str]) -> tuple[list[str
         else:
             shared.append(item)
     return shared, per_method
+
+
+def plan(specs: list[RunSpec], out: str | Path) -> list[dict]:
+    """Each run of the sweep with its directory and what ``bench train`` would do there (new,
+    done, resumes, extends, refused: ``training.planned``), reading the directories only."""
+    from bench.training import planned, resolve
+    from methods.method import load_plugin
+
+    records = {path: load_plugin(path) for spec in specs for path in spec.plugins}
+    rows = []
+    for spec in specs:
+        config = resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
+        rows.append({"task": spec.task, "method": spec.method, "variant": spec.variant, "seed": spec.seed,
+                     "run_dir": str(spec.run_dir(out)),
+                     "state": planned(spec.run_dir(out), config, [records[p] for p in spec.plugins])})
+    return rows

@@ -19,6 +19,7 @@ import platform
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -301,7 +302,12 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
         state = rundir.inspect(run_dir)
         info, notes = _prepare(run_dir, state, config_dict["config"], _defaults(config))
         if info.get("skip"):
-            return {**state.info.get("summary", {}), "run_dir": str(run_dir), "status": "done", "skipped": True}
+            changed = plugin_change(state.info.get("plugins"), plugin_records, config.method_name)
+            if changed:  # the done run's results are the old file's: say so, once, on stderr
+                print(f"note: {run_dir} is done, but {changed}; its results are the old file's: rerun with "
+                      "--force to redo it with the new one, or give another --out", file=sys.stderr, flush=True)
+            return {**state.info.get("summary", {}), "run_dir": str(run_dir), "status": "done", "skipped": True,
+                    **({"plugin_changed": changed} if changed else {})}
         spec, cls = get_task(config.task), get_method(config.method_name)
         make_base, chunk, base_info = None, 1, {}
         if cls.uses_base:
@@ -321,6 +327,47 @@ def train_online(task: str, method: str, base: str | None = "bet", seed: int = 0
             info.setdefault("repairs", []).append(note)
         rundir.write_json(run_dir / rundir.INFO, info)
         return _run(config, run_dir, info, make_base, chunk, progress, _demo_loader(spec, config, demos, progress))
+
+
+def plugin_change(stored: list | None, current: list[dict], method: str) -> str | None:
+    """How the ``--plugin`` files now loaded differ from those a run recorded (run.json's
+    ``plugins``): "PATH changed since the run was made (sha256 OLD -> NEW)"; None where none did.
+    A file is the same one by its path, or by registering the run's method (a moved copy)."""
+    changes = []
+    for new in current:
+        for old in (p for p in stored or [] if isinstance(p, dict) and p.get("sha256")):
+            same_file = old.get("path") == new["path"] or method in set(old.get("methods") or []) & set(new["methods"])
+            if same_file and old["sha256"] != new["sha256"]:
+                changes.append(f"{new['path']} changed since the run was made "
+                               f"(sha256 {old['sha256'][:12]} -> {new['sha256'][:12]})")
+                break
+    return "; ".join(changes) or None
+
+
+def planned(run_dir: Path, config: RunConfig, plugin_records: list[dict]) -> str:
+    """What ``bench train`` would do with ``run_dir`` for ``config``, in a few words (``bench
+    run --dry-run``); reads the directory only."""
+    state = rundir.inspect(run_dir)
+    if state.status == "pending" and not state.config:
+        return "new"
+    if state.config and "config" in state.config:
+        differs = _same_config(state.config["config"], to_dict(config), _defaults(config))
+        if differs:
+            return f"refused: holds another config ({differs})"
+    old, new = state.engine.get("total_steps"), config.engine.total_steps
+    if state.status == "done":
+        if isinstance(old, int) and new > old:
+            return f"done, extends {old:,} -> {new:,} env steps"
+        changed = plugin_change(state.info.get("plugins"), plugin_records, config.method_name)
+        return "done" + (f", but {changed}" if changed else "")
+    if state.status == "running":
+        return "running in another process"
+    if state.status == "damaged":
+        return "damaged: repaired from its checkpoint"
+    if isinstance(old, int) and new < old:
+        return f"refused: holds an unfinished run of {old:,} env steps"
+    resume = "resumes" if (run_dir / rundir.CHECKPOINT).exists() else "starts over"
+    return f"{state.status}: {resume}"
 
 
 def _prepare(run_dir: Path, state: rundir.RunState, config: dict, defaults: dict) -> tuple[dict, list[dict]]:

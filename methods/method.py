@@ -22,20 +22,25 @@ to act and how its actions map into the SAC losses. Override only what differs.
 | ``image_obs`` | can run on image observations (``obs_mode=rgb``): it reads the observation only as a vector (the frozen encoder's embedding, or with ``rl_encoder=drq`` the raw rows its agent encodes) and never reaches into the base's own inputs (default False; the base alone, Policy Decorator, Residual RL and JSRL: True) |
 | ``refuses_base(arch)`` (classmethod) | why the method cannot run on a base of that architecture (None: it can), checked before any work |
 | ``evaluation_steers_training`` | ``on_eval`` changes what training does (JSRL's curriculum): evaluations cannot run beside training (``engine.eval_worker``) |
-| ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE`` (default: ``uses_base``; FISH's own VINN base too) |
+| ``base_at_step0`` (property) | the step-0 evaluation is ``EVAL_BASE``, the base alone (default: ``uses_base``; FISH's own VINN base too; see Records) |
 
-**Hooks** (``self.agent`` is the ``SACAgent`` once the engine has built it; ``self.generator``
-is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task's demonstrations)
+**Hooks** (``self.generator`` is the method's RNG, checkpointed by the engine; ``ctx.demos(n)``
+loads the task's demonstrations; N is the number of envs, A the action width, D the observation
+width, chunk the base's action chunk, 1 without a base)
 
-| hook | called | must return |
+| hook | called | gets / must return |
 |---|---|---|
-| ``act(obs, mode, step)`` | each training decision (``WARMUP`` before learning starts if ``random_warmup``, then ``EXPLORE``) | ``ActOut``: env actions (N, chunk, A), what to store as the actor's output, extras to store |
-| ``eval_act(obs, mode)`` | each evaluation env step (``EVAL``: the reported policy, deterministic; ``EVAL_BASE``: the base alone, for step 0; ``CURRICULUM``: the method's own) | (N, A) actions |
-| ``reset_eval(mask)`` | evaluation envs in ``mask`` start an episode | - |
+| ``act(obs, mode, step)`` | each training decision (``WARMUP`` before learning starts if ``random_warmup``, then ``EXPLORE``); ``step`` counts decisions summed over envs | obs (N, D); ``ActOut``: env actions (N, chunk, A), what to store as the actor's output (N, ``actor_out_dim``), extras to store (dict of (N, width)) |
+| ``policy_output(obs, mode, actor_in=None)`` | by ``act`` / ``eval_output`` (the defaults call it) | (N, ``actor_out_dim``): the actor at ``actor_in`` (default ``obs``): uniform in [-1, 1] in ``WARMUP``, sampled in ``EXPLORE``, tanh(mean) otherwise; no gradient |
+| ``base_chunk(obs)`` (``ResidualMethod``) | by ``act``, once per decision (cached until ``after_decision``) | (N, chunk * A): the training base's chunk at ``obs``; ``act`` returns it in ``extras["base"]`` |
+| ``eval_act(obs, mode)`` | each evaluation env step, for all N evaluation envs (those done and waiting for the others too: their rows are ignored); ``mode``: ``EVAL`` (the reported policy, deterministic), ``EVAL_BASE`` (the base alone, for step 0), ``CURRICULUM`` (the method's own) | obs (N, D); (N, A) actions |
+| ``eval_step(obs, mode)`` (``BasePolicyMethod``) | by ``eval_act``, once per evaluation env step | (the evaluation base's action (N, A), this step's slice of the actor output (N, A), or None for ``EVAL_BASE``); it calls ``eval_output`` for the envs whose base starts a chunk |
+| ``eval_output(obs, base_chunk, mode)`` (``BasePolicyMethod``) | by ``eval_step``, at a step where n >= 1 evaluation envs' bases start a new chunk (with chunk 1: every step, for every env); ``mode``: ``EVAL`` or ``CURRICULUM`` | obs (n, D): the rows of those n envs only, not of every env; base_chunk (n, chunk * A): their new chunks; returns (n, chunk * A), handed out one step (A) at a time (default: ``policy_output(obs, mode)``) |
+| ``reset_eval(mask)`` | evaluation envs in ``mask`` (N,) start an episode | - |
 | ``observe(obs, active)`` | inside a chunk, after its first env step | - |
 | ``after_decision(next_obs, final_obs, done)`` | after each decision, before it is stored | extras at s' (dict of (N, width)) |
 | ``actor_input(obs, batch, next_state)`` | in every SAC update: the actor's input at s or s' | tensor |
-| ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | tensor |
+| ``critic_action(actor_out, batch, next_state)`` | the ONE map from actor output (+ stored extras) to the critic's action, used for data, target and actor terms alike | (B, ``critic_action_dim``) |
 | ``reward_transform(reward)`` | on every stored reward, online and offline, after ``reward_shift`` and before n-step sums and Monte-Carlo returns | the reward the critic learns from (default: unchanged; Cal-QL's scale and bias). Reported success and returns stay the env's |
 | ``critic_loss_extra(agent, batch, generator)`` | added to the critic loss (Cal-QL's conservative term) | scalar |
 | ``actor_loss(agent, batch, default, log_prob)`` | replaces the actor loss (ROT/FISH BC terms) | scalar |
@@ -43,11 +48,57 @@ is the method's RNG, checkpointed by the engine; ``ctx.demos(n)`` loads the task
 | ``pretrain_update(agent, batch, generator)`` | each update of the offline phase (``pretrain_updates``); ``batch`` is offline rows or None | dict of loss tensors (default: a SAC update on ``batch``; ROT: behaviour cloning) |
 | ``relabel_episode(rows)`` | with ``relabels_episodes``, once per finished or cut training episode, before it is stored | its rows, e.g. with new rewards (ROT's optimal-transport reward) |
 | ``offline_transitions()`` | once, when the engine is built, if ``offline_ratio`` or ``pretrain_updates`` > 0 | one dict of (T, ...) rows per episode, every buffer field, rewards unshifted (``methods.offline.demo_transitions`` makes them from demos) |
-| ``on_eval(result, step, evaluate)`` | after each reported evaluation; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum) | dict of extra row values |
-| ``train_metrics()`` | each training-log row | dict of floats |
-| ``resolved()`` | once, recorded in run.json | the option values actually used (defaults looked up) |
+| ``on_eval(result, step, evaluate)`` | after each reported evaluation, the step-0 one included; ``evaluate(mode, episodes)`` runs another one (JSRL's curriculum). Never for a method that does not learn (its one evaluation of the base stands at every grid step) | dict of extra row values (eval.csv columns; ``eval_metrics`` names those results keep) |
+| ``train_metrics()`` | once per training-log row: every ``engine.log_every`` env steps, and every 5% of an offline phase | dict of floats (train.csv rows) |
+| ``resolved()`` | once per start of ``bench train`` (a resume records it again), into run.json's ``method_resolved`` | the option values actually used (defaults looked up); the default records ``{}`` |
 | ``state_dict()`` / ``load_state_dict(state)`` | checkpoints | tensors and plain values |
 | ``eval_state()`` / ``load_eval_state(state)`` | with ``engine.eval_worker``: what an evaluation changes that the next one starts from (the evaluation base's histories and RNG): the evaluation worker keeps its own, and hands it back with each result for the checkpoint | tensors and plain values |
+
+The critics: ``agent.q(obs, action)`` returns (``sac.num_critics``, N), one row per critic
+(``.min(0).values`` is SAC's pessimistic value); ``agent.q(obs, action, target=True)`` the
+target critics'.
+
+**Acting and learning.** ``self.agent`` (None for a method that does not learn) is what
+``act``, ``eval_act`` and ``eval_output`` act with: on ``engine.device=cpu`` the learner itself;
+on a GPU a copy on the CPU, beside the simulators, refreshed after each round of updates, so
+acting tensors stay on the CPU. The update hooks (``actor_input``, ``critic_action``,
+``critic_loss_extra``, ``actor_loss``, ``pretrain_update``) get batches on ``engine.device``
+and the learner as their ``agent`` argument; ``to(device)`` moves what they read there. The
+env clips every executed action to the task's bounds, [-1, 1] per dimension
+(``tasks.envs.VecTaskEnv.step``); what ``act`` stores and ``critic_action`` returns are not
+clipped: a critic that takes base + residual sees the unclipped sum unless ``critic_action``
+clamps it (Policy Decorator's ``critic_input=sum`` does not; FISH clamps its executed action in
+``act`` and ``eval_act``).
+
+**Records.** eval.csv gets a row per evaluation: at step 0, every ``engine.eval_every`` env
+steps and at the end. The step-0 row is the base alone (``EVAL_BASE``, policy ``base``) for
+every method with ``base_at_step0``, by design: each curve starts from the success the method
+is judged against, and the learned part is first evaluated at ``eval_every``. train.csv is
+written at the first log row, once the run reaches ``engine.log_every`` env steps (or at the
+first 5% of an offline phase): a shorter run has none.
+
+**Non-finite values.** A non-finite value among the losses of a round of updates (every value
+an update returns) stops the run as ``failed`` (``Diverged``, exit status 1, no DONE). A
+non-finite ``env_step``, ``success_once``, ``success_at_end``, ``return`` or ``length`` in
+eval.csv marks the run ``damaged`` (left out of plots and tables, named by ``bench status``);
+the extra columns of ``on_eval`` and the values of train.csv (``train_metrics``) are written as
+they are and not checked.
+
+**The evaluation worker** (``engine.eval_worker=True``): evaluations run in a forked copy of the
+run. Each starts from the method's ``state_dict()`` as it was when the evaluation was due and
+the worker's own ``eval_state()``; what ``eval_act``, ``eval_output`` and ``on_eval`` change
+there (a counter, a list) stays in the worker, except the ``eval_state()`` it hands back and
+the dict ``on_eval`` returns. So a counter of evaluation events that ``train_metrics`` reports
+stays at its training-side value, and a value ``act`` changes reaches ``on_eval`` only through
+``state_dict()`` (else as it was at the fork, the first evaluation); a method whose ``on_eval``
+changes training sets ``evaluation_steers_training``.
+
+**Modes and errors.** The mode constants ``WARMUP``, ``EXPLORE``, ``EVAL``, ``EVAL_BASE`` and
+``CURRICULUM`` (and ``MODES``) are this module's: ``from methods.method import EVAL, EXPLORE``.
+A ``BenchError`` raised by a method (in ``__init__``, a hook) is the user's error: one line
+on stderr, exit status 2 (the run is recorded ``failed`` with it); a
+``ValueError`` of ``Config.__post_init__`` becomes a one-line ``--set`` error, exit 2, before any
+work; any other exception is a bug: a traceback, exit status 1, the run ``failed``.
 
 Sizes the engine builds networks and buffer from: ``actor_in_dim``, ``actor_out_dim``,
 ``critic_action_dim`` and ``extra_fields()`` (``{name: width}`` of the extras ``act`` and
@@ -57,7 +108,7 @@ base: ``sac_finetune``), ``make_agent(sac_cfg)`` the whole off-policy update (``
 Methods on a frozen base subclass ``BasePolicyMethod`` (the base and its evaluation twin,
 evaluation chunk bookkeeping); residual methods subclass ``ResidualMethod``, which also stores
 the base action at s and s' once per decision (``base_chunk(obs)`` gives it to ``act``, which
-returns it in ``extras["base"]``; README, "Writing a residual", and ``examples/gated_residual.py``);
+returns it in ``extras["base"]``; docs/writing-a-method.md and ``examples/gated_residual.py``);
 methods whose actor is the base network subclass ``methods.finetune.BaseActorMethod``; methods
 mixing demos into their batches subclass ``methods.offline.OfflineMethod``. Register with ``@register_method``; external
 packages register through the ``bench.methods`` entry-point group, and ``load_plugin(path)``
@@ -414,7 +465,8 @@ _METHODS: dict[str, type[Method]] = {}
 _BUILTINS = ("methods.plugins.policy_decorator", "methods.plugins.jsrl", "methods.plugins.base_only",
              "methods.plugins.sac", "methods.plugins.rlpd", "methods.plugins.calql",
              "methods.plugins.rot", "methods.plugins.fish", "methods.plugins.sac_finetune",
-             "methods.plugins.ppo_finetune", "methods.plugins.dipo")
+             "methods.plugins.ppo_finetune", "methods.plugins.dipo", "methods.plugins.resfit",
+             "methods.plugins.dsrl")
 _discovered = False
 
 

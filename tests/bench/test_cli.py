@@ -101,3 +101,69 @@ def test_a_file_that_is_not_a_checkpoint_is_one_line_of_ours(tmp_path, capsys, c
 def test_a_threshold_outside_0_1_is_refused(tmp_path, capsys):
     assert main(["table", str(tmp_path), "--threshold", "7"]) == 2
     assert "--threshold is a success rate in (0, 1], got 7.0" in capsys.readouterr().err
+
+
+PLUGIN = ("from methods.method import register_method\n"
+          "from methods.plugins.sac import SAC\n"
+          "@register_method\n"
+          "class Mine(SAC):\n"
+          "    name = 'test_mine'\n"
+          "    ablations = {'test_family': [('lr=1', ('sac.actor_lr=1e-3',))]}\n")
+
+
+def test_run_help_lists_the_ablation_families_a_plugin_file_declares(tmp_path):
+    plugin = tmp_path / "mine.py"
+    plugin.write_text(PLUGIN)
+    plain = run_cli("run", "--help")
+    assert plain.returncode == 0 and "policy_decorator" in plain.stdout and "test_family" not in plain.stdout
+    with_plugin = run_cli("run", "--help", "--plugin", str(plugin))
+    assert with_plugin.returncode == 0, with_plugin.stderr
+    assert "test_family (test_mine)" in " ".join(with_plugin.stdout.split())  # help wraps its lines
+    missing = run_cli("run", "--help", "--plugin", str(tmp_path / "gone.py"))
+    assert missing.returncode == 2 and missing.stderr.count("\n") == 1 and "plugin file not found" in missing.stderr
+
+
+def test_a_dry_run_prints_the_sweeps_runs_and_what_is_done_and_trains_nothing(tmp_path):
+    from bench.training import train_online
+    from tests.methods.test_online import TINY
+
+    out = tmp_path / "sweep"
+    sweep = ["run", "--methods", "sac", "--tasks", "adroit/Door", "--seeds", "2", "--steps", "200",
+             *[x for o in TINY for x in ("--set", o)], "--out", str(out), "--dry-run"]
+    first = run_cli(*sweep)
+    assert first.returncode == 0, first.stderr
+    assert not out.exists()  # nothing written: no sweep.json, no run directory
+    lines = first.stdout.splitlines()
+    assert lines[0].split() == ["task", "method", "variant", "seed", "state", "run", "directory"]
+    assert [line.split()[:5] for line in lines[1:3]] == [["adroit/Door", "sac", "nobase", str(s), "new"] for s in (0, 1)]
+    assert lines[1].split()[-1] == str(out / "adroit/Door/sac/nobase/seed=0")
+    assert lines[-1].startswith("dry run: 2 runs, 0 done already, 2 to run")
+    train_online("adroit/Door", "sac", seed=0, steps=200, overrides=TINY, out=out / "adroit/Door/sac/nobase/seed=0",
+                 progress=False)
+    again = run_cli(*sweep, "--json")
+    assert again.returncode == 0, again.stderr
+    rows = json.loads(again.stdout)["runs"]
+    assert [(r["seed"], r["state"]) for r in rows] == [(0, "done"), (1, "new")]
+    longer = run_cli(*[a if a != "200" else "400" for a in sweep])
+    assert "done, extends 200 -> 400 env steps" in longer.stdout and not (out / "sweep.json").exists()
+
+
+def test_a_done_run_whose_plugin_file_changed_says_so_in_one_line(tmp_path):
+    from tests.methods.test_online import TINY
+
+    plugin = tmp_path / "mine.py"
+    plugin.write_text(PLUGIN)
+    train = ["train", "adroit/Door", "--method", "test_mine", "--plugin", str(plugin), "--steps", "200",
+             *[x for o in TINY for x in ("--set", o)], "--out", str(tmp_path / "run")]
+    made = run_cli(*train)
+    assert made.returncode == 0, made.stderr
+    same = run_cli(*train)
+    assert same.returncode == 0 and "(already done)" in same.stdout and "changed" not in same.stderr
+    plugin.write_text(PLUGIN + "    description = 'edited'\n")
+    edited = run_cli(*train)
+    assert edited.returncode == 0 and "(already done)" in edited.stdout
+    notes = [line for line in edited.stderr.splitlines() if "changed since the run was made" in line]
+    assert len(notes) == 1 and "--force" in notes[0] and "another --out" in notes[0] and str(plugin) in notes[0]
+    forced = run_cli(*train, "--force")
+    assert forced.returncode == 0 and "already done" not in forced.stdout
+    assert "changed" not in run_cli(*train).stderr  # redone with the edited file: nothing to say

@@ -57,3 +57,11 @@ def test_the_cli_refuses_an_unfinished_run_in_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "bench.cli", "reproduce", str(run_dir)], capture_output=True, text=True)
     assert out.returncode == 2 and "not a finished run" in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_rerun_shorter_than_the_log_interval_compares_what_both_runs_have(tmp_path):
+    run_dir = tmp_path / "stored"
+    train_online(DOOR, "sac", steps=400, overrides=TINY, out=run_dir, progress=False)
+    assert (run_dir / rundir.TRAIN).exists()  # 400 env steps: rows at 200 and 400
+    result = reproduce(run_dir, steps=1, progress=False)  # its rerun logs no row (engine.log_every=200): no train.csv
+    assert result.difference is None and (result.evals, result.train_rows) == (1, 0)

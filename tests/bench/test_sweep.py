@@ -689,3 +689,28 @@ def test_the_dashed_base_line_is_drawn_only_where_every_curve_starts_from_one_ba
     assert same[-1] == "base policy (step 0)"
     mixed = labels(tmp_path / "mixed", [("policy_decorator", "mlp", 0.6), ("ppo_finetune", "mlp-modified", 0.5)])
     assert "base policy (step 0)" not in mixed  # an average of two bases' step 0 would be nobody's base
+
+
+def test_a_root_of_sweeps_also_draws_the_folders_of_runs_in_no_sweep_such_as_the_quickstart(tmp_path):
+    from bench import rundir
+
+    steps = np.array([0, 100, 200])
+    for folder, final in (("study", 0.5), ("quickstart", 0.9)):  # bench quickstart writes no sweep.json
+        for seed in range(2):
+            write_run(tmp_path / folder / "adroit/Pen/policy_decorator/mlp" / f"seed={seed}", "adroit/Pen",
+                      "policy_decorator", seed, np.array([0.4, 0.6, final]), steps)
+    rundir.write_sweep(tmp_path / "study", ["run"], [], [])
+    write_run(tmp_path / "adroit/Door/sac/nobase/seed=0", "adroit/Door", "sac", 0, np.array([0.1, 0.2, 0.3]), steps)
+    plot = subprocess.run([sys.executable, "-m", "bench.cli", "plot", str(tmp_path), "--reps", "50"],
+                          capture_output=True, text=True)
+    assert plot.returncode == 0, plot.stderr[-1500:]
+    for folder in ("study", "quickstart"):
+        assert (tmp_path / folder / "figures" / "curves.png").exists(), folder
+    assert f"== {tmp_path / 'quickstart'} (runs in no sweep) ==" in plot.stderr
+    # a run right under the root cannot be drawn apart from the sweeps: one line says so and how
+    notes = [line for line in plot.stderr.splitlines() if line.startswith("note: 1 runs under")]
+    assert len(notes) == 1 and "bench plot DIR" in notes[0]
+    table = subprocess.run([sys.executable, "-m", "bench.cli", "table", str(tmp_path)], capture_output=True, text=True)
+    assert table.returncode == 0, table.stderr
+    assert [s.splitlines()[0] for s in table.stdout.split("## ")[1:]] == [str(tmp_path / "quickstart"),
+                                                                          str(tmp_path / "study")]
