@@ -474,15 +474,17 @@ class Engine:
         start = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
         actor = self.count.updates >= self.sac.critic_warmup
+        every = self.sac.actor_every  # TD3's delayed actor: update u (0-based) steps it where (u + 1) % every == 0
         updates = updates or self.sac.updates_per_round
         with self._precision():
-            for _ in range(updates):
+            for i in range(updates):
                 if pretraining:
                     batch = (self.offline.sample(self.sac.batch_size, self.generator)
                              if self.offline is not None else None)
                     losses = self.method.pretrain_update(self.agent, batch, self.update_generator)
                 else:
-                    losses = self._agent_update(self._sample(), self.method, self.update_generator, actor)
+                    step_actor = actor and (every == 1 or (self.count.updates + i + 1) % every == 0)
+                    losses = self._agent_update(self._sample(), self.method, self.update_generator, step_actor)
                 for key, value in losses.items():
                     sums[key] = sums[key] + value if key in sums else value
         self._account(sums, updates, start)
@@ -533,8 +535,9 @@ class Engine:
             reward = self.method.reward_transform(episode["reward"] + self.cfg.reward_shift)
             episode = {**episode, "reward": reward,
                        "mc_return": mc_returns(reward, episode["terminated"], self.sac.gamma)}
-            if self.sac.n_step > 1:
-                episode = NStepReturns.of_episode(episode, ("next_obs", "terminated"), self.sac.n_step, self.sac.gamma)
+            if self.sac.n_step > 1:  # the fields at s' (the extras named *_next too) come from the row bootstrapped from
+                at_next = ("next_obs", "terminated", *(key for key in fields if key.endswith("_next")))
+                episode = NStepReturns.of_episode(episode, at_next, self.sac.n_step, self.sac.gamma)
             parts.append(episode)
         missing = set(fields) - set(parts[0]) if parts else set()
         if missing or not parts:

@@ -14,6 +14,7 @@ hooks never call back into the update.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -65,6 +66,13 @@ class SACConfig:
             is computed on a target copy of it).
         noise_clip: with ``fixed_std``, the noise of the target's and the actor loss's samples is
             clipped to +-noise_clip (DrQ-v2's target smoothing); exploration noise is not.
+        actor_target: a Polyak copy of the actor (rate ``tau``, stepped with each actor update) samples
+            the TD target's a' (TD3's target policy; ResFiT); off: the actor itself (SAC, DrQ-v2).
+        actor_every: the actor (and its target) learn on every k-th update only, the critics on
+            all (TD3's delayed policy updates; ResFiT: one actor update per 4); 1: every update.
+        actor_loss_noise: the actor loss scores a sample of the actor (SAC; DrQ-v2's clipped noise
+            with ``fixed_std``); off: its deterministic output (TD3's deterministic policy
+            gradient; ResFiT).
         fused_adam: one fused Adam kernel per optimiser instead of the multi-tensor (foreach) Adam,
             which gives the plain loop's numbers bit for bit; fused rounds differently (~3e-8 per
             step), so it is an option (``benchmarks/update_profile.py`` measures it).
@@ -98,6 +106,9 @@ class SACConfig:
     fixed_std: float | None = None
     noise_clip: float = 0.3
     critic_trunk: int | None = None
+    actor_target: bool = False
+    actor_every: int = 1
+    actor_loss_noise: bool = True
     fused_adam: bool = False
 
     def __post_init__(self):
@@ -105,7 +116,7 @@ class SACConfig:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("batch_size", "training_freq", "num_critics", "n_step", "target_samples"):
+        for name in ("batch_size", "training_freq", "num_critics", "n_step", "target_samples", "actor_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -279,6 +290,7 @@ class SACAgent(nn.Module):
             self.actor = SquashedGaussianActor(actor_in, actor_out, cfg.hidden, (cfg.log_std_min, cfg.log_std_max))
         else:
             self.actor = FixedStdActor(actor_in, actor_out, cfg.hidden, cfg.fixed_std, cfg.noise_clip)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False) if cfg.actor_target else None
         trunk = None if cfg.critic_trunk is None else (critic_obs, cfg.critic_trunk)
         self.critic = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm, trunk)
         self.critic_target = EnsembleMLP(cfg.num_critics, critic_obs + critic_act, cfg.hidden, cfg.critic_layer_norm,
@@ -361,7 +373,9 @@ class SACAgent(nn.Module):
     def _actor_update(self, batch, method, generator, beta) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         actor_out, log_prob = self.actor(method.actor_input(batch["obs"], batch, next_state=False), generator,
-                                         clip_noise=True)
+                                         deterministic=not cfg.actor_loss_noise, clip_noise=True)
+        if log_prob is None:  # the deterministic output (TD3's loss): no entropy term
+            log_prob = torch.zeros(len(actor_out), device=actor_out.device)
         q_all = self.q(batch["obs"], method.critic_action(actor_out, batch, next_state=False), frozen=True)
         q_pi = q_all.mean(0) if cfg.actor_q == "mean" else q_all.min(0).values
         actor_loss = method.actor_loss(self, batch, (beta * log_prob - q_pi).mean(), log_prob)
@@ -369,6 +383,9 @@ class SACAgent(nn.Module):
         actor_loss.backward()
         actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm, foreach=True)
         self.actor_optim.step()
+        if self.actor_target is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.actor_target.parameters()), list(self.actor.parameters()), cfg.tau)
 
         if cfg.autotune and cfg.fixed_std is None:
             entropy_loss = -(self.log_entropy_coef * (log_prob.detach() + self.target_entropy)).mean()
@@ -384,14 +401,15 @@ class SACAgent(nn.Module):
     def sac_target(self, batch: dict[str, torch.Tensor], method, beta: torch.Tensor, generator: torch.Generator,
                    target_samples: int | None = None, entropy_backup: bool | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) (min_j Qbar_j(s', a') - beta log pi(a'|s')), j over all critics
-        or a random ``target_subset`` of them, maxed over ``target_samples`` draws of a'; one gamma per
-        decision, so per chunk for chunked bases (as the official code). n-step rows carry their
-        own ``discount`` (gamma^m) and reward sum."""
+        or a random ``target_subset`` of them, maxed over ``target_samples`` draws of a' (drawn from the
+        target actor with ``actor_target``); one gamma per decision, so per chunk for chunked bases (as
+        the official code). n-step rows carry their own ``discount`` (gamma^m) and reward sum."""
         k = self.cfg.target_samples if target_samples is None else target_samples
         entropy_backup = self.cfg.entropy_backup if entropy_backup is None else entropy_backup
         rows = batch if k == 1 else {key: value.repeat_interleave(k, 0) for key, value in batch.items()}
-        next_out, next_log_prob = self.actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator,
-                                             clip_noise=True)
+        actor = self.actor if self.actor_target is None else self.actor_target
+        next_out, next_log_prob = actor(method.actor_input(rows["next_obs"], rows, next_state=True), generator,
+                                        clip_noise=True)
         q_next = self.q(rows["next_obs"], method.critic_action(next_out, rows, next_state=True), target=True)
         subset = self.cfg.target_subset
         if subset is not None and subset < len(q_next):

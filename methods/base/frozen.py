@@ -163,6 +163,22 @@ class FrozenPolicy:
         self.compute_seconds += time.perf_counter() - start
         return out
 
+    @torch.no_grad()
+    def chunk_from_noise(self, noise: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(n, chunk_len, act_dim) env actions: the executed chunk a diffusion base samples from the
+        initial noise ``noise`` (n, pred_horizon * act_dim, or (n, pred_horizon, act_dim)) by its
+        deterministic DDIM, at the windows of the envs in ``rows`` (default all) as last pushed or
+        acted on. Changes no state and draws nothing (DSRL steers this noise)."""
+        if not hasattr(self.model, "sample_scheduler"):
+            raise BenchError(f"only a diffusion base samples from a given initial noise; this is a {self.model.arch_name}")
+        history = self._history if rows is None else self._history[rows]
+        start = time.perf_counter()
+        if self.model.training:
+            self.model.train(False)
+        out = self.model.predict(history, noise=noise)
+        self.compute_seconds += time.perf_counter() - start
+        return self.norm.unaction(out)
+
     def current_chunk(self) -> torch.Tensor:
         """(N, chunk_len, act_dim): every env's current chunk, in env action units."""
         return self.norm.unaction(self._queue)

@@ -467,11 +467,16 @@ class DiffusionPolicy(BaseModel):
         return F.mse_loss(self.unet(noisy, steps, obs.flatten(1)), noise)
 
     @torch.no_grad()
-    def sample(self, obs, generator=None):
+    def sample(self, obs, generator=None, noise=None):
         """(B, pred_horizon, A): a whole predicted sequence by DDIM (the one sampler: acting,
-        and DIPO's targets), from noise drawn with ``generator``."""
+        and DIPO's targets), from noise drawn with ``generator``, or from the given initial noise
+        ``noise`` (B, pred_horizon, A): DDIM with eta 0 is deterministic, so the sequence is then a
+        function of (obs, noise) alone (DSRL steers it)."""
         c = self.config
-        x = torch.randn((len(obs), c.pred_horizon, self.act_dim), generator=generator, device=obs.device)
+        if noise is None:
+            x = torch.randn((len(obs), c.pred_horizon, self.act_dim), generator=generator, device=obs.device)
+        else:
+            x = noise.to(obs.device, torch.float32).reshape(len(obs), c.pred_horizon, self.act_dim)
         cond = obs.flatten(1)
         for t in self.sample_scheduler.timesteps:
             eps = self.unet(x, t.expand(len(x)).to(obs.device), cond)
@@ -484,8 +489,8 @@ class DiffusionPolicy(BaseModel):
         start = self.config.obs_horizon - 1
         return slice(start, start + self.config.act_horizon)
 
-    def predict(self, obs, generator=None):
-        return self.sample(obs, generator)[:, self.executed]
+    def predict(self, obs, generator=None, noise=None):
+        return self.sample(obs, generator, noise)[:, self.executed]
 
 
 class SinusoidalEmbedding(nn.Module):
