@@ -2,6 +2,9 @@
 site_name: bench
 site_description: A harness for improving large offline-trained robot policies through online interaction
 docs_dir: docs
+# the griffe extension below is build code, not a page
+exclude_docs: |
+  _griffe/
 strict: true
 theme:
   name: material
@@ -24,6 +27,10 @@ plugins:
         python:
           paths: ["."]
           options:
+            # bench's option dataclasses open their docstrings with an unindented `Args:` list;
+            # this reads each field as a row of the parameter table (docs/_griffe/)
+            extensions:
+              - docs/_griffe/options_docstrings.py
             docstring_style: google
             docstring_options:
               # the docstrings document grouped arguments ("num_envs / eval_envs") and leave
@@ -49,7 +56,21 @@ nav:
       - Tasks and demonstrations: tasks.md
       - Base policies: base-policies.md
       - Online training: online-training.md
-      - Methods: methods.md
+      - Methods:
+          - Overview: methods.md
+          - Policy Decorator and Residual RL: methods/policy_decorator.md
+          - Jump-Start RL: methods/jsrl.md
+          - The base alone: methods/base.md
+          - SAC from scratch: methods/sac.md
+          - RLPD: methods/rlpd.md
+          - Cal-QL: methods/calql.md
+          - ROT: methods/rot.md
+          - FISH: methods/fish.md
+          - RL fine-tuning (SAC): methods/sac_finetune.md
+          - RL fine-tuning (PPO): methods/ppo_finetune.md
+          - DIPO: methods/dipo.md
+          - ResFiT: methods/resfit.md
+          - DSRL and DSRL-NA: methods/dsrl.md
       - Writing a method: writing-a-method.md
       - Sweeps, SLURM and resuming: sweeps.md
       - Results, tables and plots: results.md
