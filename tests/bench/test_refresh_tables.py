@@ -23,15 +23,15 @@ def test_a_readme_table_is_rewritten_from_the_done_runs_on_its_own_columns_and_t
               np.array([0.5, 0.1, 0.9]), steps[:2], status="running")  # not done: left out
     prose = ["# a study", "", "Policy Decorator is ahead.", ""]
     other = ["| x | y |", "|---|---|", "| 1 | 2 |"]
-    stale = ["| method | n | base -> final |", "|---|---|---|", "| policy_decorator | 1 | 0.50 -> 0.80 |"]
+    stale = ["| method | n | base -> final ± sd |", "|---|---|---|", "| policy_decorator | 1 | 0.50 -> 0.80 |"]
     runs = ["| group | runs | commit recorded in run.json, base weights (seeds) |", "|---|---|---|", "| old | 1 | x |"]
     (tmp_path / "README.md").write_text("\n".join(prose + stale + [""] + other + [""] + runs) + "\n")
     subprocess.run([sys.executable, str(ROOT / "scripts/refresh_study_tables.py"), str(tmp_path), "--runs-table"],
                    check=True, cwd=ROOT)
     lines = (tmp_path / "README.md").read_text().splitlines()
     assert lines[:4] == prose
-    assert lines[4:8] == ["| method | n | base -> final |", "|---|---|---|",
-                          "| policy_decorator | 2 | 0.50 -> 0.70 ± 0.10 |", "| residual_rl | 1 | 0.50 -> 0.20 ± 0.00 |"]
+    assert lines[4:8] == ["| method | n | base -> final ± sd |", "|---|---|---|",  # sample sd: ddof 1; none of one seed
+                          "| policy_decorator | 2 | 0.50 -> 0.70 ± 0.14 |", "| residual_rl | 1 | 0.50 -> 0.20 |"]
     assert lines[9:12] == other  # a table bench does not print stays as it is
     assert lines[13:] == [
         "| group | runs | commit recorded in run.json, base weights (seeds) | success by seed, step 0 -> final |",
