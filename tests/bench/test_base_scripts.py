@@ -1,0 +1,52 @@
+"""The base-policy scripts' tables, from measurement files the test writes (no simulator: the
+measurements themselves are ``bench probe-base``'s, tested in test_probe.py)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _rows(clean: float, drop: float) -> list[dict]:
+    rows = [{"perturbation": "none", "size": 0.0, "success": clean, "episodes": 100}]
+    rows += [{"perturbation": "noise", "size": s, "success": clean, "episodes": 100} for s in (0.01, 0.03, 0.1)]
+    rows += [{"perturbation": "offset", "size": sign * s, "success": drop, "episodes": 100}
+             for s in (0.01, 0.03, 0.1, 0.2, 0.3) for sign in (1, -1)]
+    return rows
+
+
+def test_the_robustness_table_and_figure_render_from_the_measurement_files(tmp_path):
+    for label, clean in (("1.0M", 0.07), ("3.1M", 0.48)):
+        for mode in ("eval", "dropout"):
+            (tmp_path / f"probe_{label}_{mode}.json").write_text(json.dumps({"rows": _rows(clean, 0.0)}))
+        (tmp_path / f"fresh_{label}.json").write_text(json.dumps(
+            {"step": 500, "selection_success": clean, "selection_episodes": 100, "fresh_success": 0.5,
+             "fresh_episodes": 100, "mode": "dropout"}))
+    done = subprocess.run([sys.executable, "scripts/base_robustness.py", "--task", "adroit/Door", "--out",
+                           str(tmp_path), "--render-only", "--labels", "1.0M,3.1M"],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-800:]
+    table = (tmp_path / "table.md").read_text()
+    assert "| 3.1M | 500 | 48% (100) | 50% (dropout) |" in table
+    assert "| 3.1M | 48% | 48% | 48% | 48% | 0% |" in table  # clean, the three noise sizes, +0.01
+    assert table.count("| 1.0M |") == 3 and (tmp_path / "robustness.png").stat().st_size > 10_000
+
+
+def test_the_pinned_bases_table_reads_each_pin_and_its_probe_at_the_papers_alpha(tmp_path):
+    door = tmp_path / "door"
+    (door / "robustness").mkdir(parents=True)
+    (door / "bet.json").write_text(json.dumps(
+        {"task": "adroit/Door", "file": "bet.pt", "sha256": "ab" * 32, "label": "10.2M", "rollout_mode": "dropout",
+         "steps": 5000, "batch_size": 2048, "best_step": 4500, "final_success": 0.74, "train_time_s": 7200,
+         "cpu": "AMD EPYC"}))
+    rows = _rows(0.7, 0.1)
+    rows[2]["success"] = 0.66  # N(0, 0.03)
+    (door / "robustness" / "probe_10.2M_dropout.json").write_text(json.dumps({"rows": rows}))
+    done = subprocess.run([sys.executable, "scripts/pin_base.py", "table", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-800:]
+    line = next(x for x in done.stdout.splitlines() if x.startswith("| adroit/Door"))
+    assert "| 10.2M (step 4500 of 5000) | 74% | 78% | 70% / 66% / 10%, 10% (100 ep.) | dropout |" in line
+    assert "`abababababab`" in line and "2.0 h" in line
