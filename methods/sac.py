@@ -206,12 +206,19 @@ class FixedStdActor(nn.Module):
         mean = torch.tanh(self.mean(self.trunk(x)))
         if deterministic:
             return mean, None
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device) * self.std
-        if clip_noise:
-            noise = noise.clamp(-self.noise_clip, self.noise_clip)
-        action = mean + noise
-        action = action - action.detach() + action.detach().clamp(-1, 1)
-        return action, torch.zeros(len(x), device=x.device)
+        return fixed_std_sample(mean, self.std, self.noise_clip if clip_noise else None, generator)
+
+
+def fixed_std_sample(mean: torch.Tensor, std: float, noise_clip: float | None,
+                     generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """DrQ-v2's exploration: clip(mean + std * eps, -1, 1), eps clipped to +-noise_clip where given,
+    the outer clip straight-through for gradients; log-prob 0 (no entropy term)."""
+    noise = torch.randn(mean.shape, generator=generator, device=mean.device) * std
+    if noise_clip is not None:
+        noise = noise.clamp(-noise_clip, noise_clip)
+    action = mean + noise
+    action = action - action.detach() + action.detach().clamp(-1, 1)
+    return action, torch.zeros(len(mean), device=mean.device)
 
 
 def _frozen_forward(layers, h: torch.Tensor) -> torch.Tensor:

@@ -60,7 +60,7 @@ from torch import nn
 
 from methods.method import EVAL_BASE, WARMUP, ActOut, BasePolicyMethod, register_method
 from methods.offline import DemoOptions, OfflineMethod, demo_transitions, method_demos, summary
-from methods.sac import _mlp
+from methods.sac import _mlp, fixed_std_sample
 
 
 @dataclass
@@ -110,12 +110,7 @@ class ResidualActor(nn.Module):
         mean = self.scale * torch.tanh(self.net(x))
         if deterministic:
             return mean, None
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device) * self.std
-        if clip_noise:
-            noise = noise.clamp(-self.noise_clip, self.noise_clip)
-        action = mean + noise
-        action = action - action.detach() + action.detach().clamp(-1, 1)
-        return action, torch.zeros(len(x), device=x.device)
+        return fixed_std_sample(mean, self.std, self.noise_clip if clip_noise else None, generator)
 
 
 @register_method
