@@ -26,7 +26,7 @@ STEPS = 80_000
 # Policy Decorator as in the Pen study's best variant (results/pen_study, mlp-critic_layer_norm): alpha 0.3
 # (the paper's Pen value), H 20k (its 100k scaled to a CPU budget), a LayerNorm critic (not the
 # paper's: it halves the early dip, results/collapse_study), and learning rates 3e-4 (RLPD's; the
-# paper's 1e-4 ends at its base at 80k on these seeds, README top). 80k env steps is what two seeds
+# paper's 1e-4 ends at its base at 80k on these seeds, docs/quickstart.md). 80k env steps is what two seeds
 # do in about 9 minutes on 2 cores. One torch thread per run: the thread count changes the
 # initial weights (QR) and so the numbers.
 ONLINE_OVERRIDES = ["sac.learning_starts=2000", "sac.critic_layer_norm=True", "sac.actor_lr=3e-4",

@@ -50,7 +50,7 @@ class OptimConfig:
         std as is). A dim the demos barely vary (StackCube's cube-B height: std 7e-5 m) turns a
         sub-millimetre change into a z-score far outside training; the floor is stored with the
         checkpoint's statistics, so every rollout of the base sees the same scaling. (Measured:
-        it does not make the StackCube BeT less fragile; README, "Observation std floor".)
+        it does not make the StackCube BeT less fragile; docs/base-policies.md, "Observation std floor".)
     """
 
     steps: int = 1000
