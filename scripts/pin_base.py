@@ -56,7 +56,7 @@ def pin(run_dir: Path, out: Path, name: str, command: str, label: str | None) ->
 
 
 def table(root: Path) -> str:
-    lines = ["| task | base | samples | success, 100 fresh episodes | paper | clean / N(0, 0.03) / +-alpha (probe) "
+    lines = ["| task | base | training samples seen | success, 100 fresh episodes | paper | clean / N(0, 0.03) / +-alpha (probe) "
              "| mode | sha256 | train time | CPU |", "|---|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(root.glob("*/*.json")):
         r = json.loads(path.read_text())
@@ -64,7 +64,7 @@ def table(root: Path) -> str:
             continue
         paper = PAPER.get(r["task"], (None, None))[1 if "modified" in r["file"] else 0]
         probe = _probe_cell(path.parent, r)
-        samples = r["steps"] * r["batch_size"] / 1e6
+        samples = r["best_step"] * r["batch_size"] / 1e6  # what the pinned checkpoint saw
         lines.append(f"| {r['task']} | [{r['file']}]({path.parent.name}/{r['file']}) | {samples:.1f}M "
                      f"(step {r['best_step']} of {r['steps']}) | {r['final_success']:.0%} | "
                      f"{'-' if paper is None else f'{paper:.0%}'} | {probe} | {r['rollout_mode']} | "

@@ -48,5 +48,5 @@ def test_the_pinned_bases_table_reads_each_pin_and_its_probe_at_the_papers_alpha
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-800:]
     line = next(x for x in done.stdout.splitlines() if x.startswith("| adroit/Door"))
-    assert "| 10.2M (step 4500 of 5000) | 74% | 78% | 70% / 66% / 10%, 10% (100 ep.) | dropout |" in line
+    assert "| 9.2M (step 4500 of 5000) | 74% | 78% | 70% / 66% / 10%, 10% (100 ep.) | dropout |" in line
     assert "`abababababab`" in line and "2.0 h" in line
