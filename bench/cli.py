@@ -529,7 +529,8 @@ def cmd_table(args) -> int:
                 print(render_curves(curves(table, metric=args.metric), args.format), end="")
             elif view == "intervals":
                 print(render_intervals(intervals(table, metric=args.metric, reference=args.reference,
-                                                 threshold=args.threshold, cache_dir=sweep / ".cache"),
+                                                 threshold=args.threshold, cache_dir=sweep / ".cache",
+                                                 last=args.last),
                                        args.format), end="")
             else:
                 print(render(summary(table, metric=args.metric, threshold=args.threshold, last=args.last),

@@ -255,9 +255,11 @@ def render_timing(frame: pd.DataFrame, fmt: str) -> str:
 
 
 def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str = "policy_decorator",
-              threshold: float = 0.8, reps: int = 2_000, cache_dir: Path | None = None, warn=print) -> pd.DataFrame:
+              threshold: float = 0.8, reps: int = 2_000, cache_dir: Path | None = None, warn=print,
+              last: int = 1) -> pd.DataFrame:
     """One row per algorithm (``method`` or ``method/variant``, as the aggregate figures name
-    them): IQM and mean of the final success with 95% stratified-bootstrap CIs (rliable's
+    them): IQM and mean of the final success (each run's mean of its ``last`` evaluations, as
+    ``summary``) with 95% stratified-bootstrap CIs (rliable's
     estimators, ``bench.aggregate``), the probability that ``reference`` improves on it, and
     sample efficiency: the median env steps at which a run first reaches its own step-0
     success (the base's, for methods on a base) after step 0 (0 for the base itself), and
@@ -266,7 +268,10 @@ def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str 
 
     curves = align(table, metric, warn=warn)
     full, tasks, steps = aggregate.score_arrays(curves, final_only=False)
-    final = {name: scores[:, :, -1] for name, scores in full.items()}  # what final_only=True returns
+    if last < 1:
+        raise BenchError(f"--last must be >= 1, got {last}")
+    last = min(last, len(steps))
+    final = {name: scores[:, :, -last:].mean(-1) for name, scores in full.items()}  # last 1: final_only=True's
     est = aggregate.interval_estimates(final, reps=reps, cache_dir=cache_dir)
     ref = next((n for n in final if n.split("/")[0] == reference), None)
     poi = aggregate.probability_of_improvement(final, ref, reps=reps, cache_dir=cache_dir) if ref else {}
@@ -294,7 +299,7 @@ def intervals(table: pd.DataFrame, metric: str = "success_once", reference: str 
                      f"steps_to_{threshold:g}": _median(to_threshold),
                      "reached_threshold": int(np.sum(~np.isnan(to_threshold)))})
     frame = pd.DataFrame(rows).sort_values("iqm", ascending=False, kind="stable").reset_index(drop=True)
-    frame.attrs.update(reference=ref, threshold=threshold)
+    frame.attrs.update(reference=ref, threshold=threshold, final_of=last)
     return frame
 
 
@@ -312,10 +317,12 @@ def render_intervals(frame: pd.DataFrame, fmt: str) -> str:
         return [f"{v:,.0f} ({r}/{k})" if v is not None and v == v else f"never (0/{k})"
                 for v, r, k in zip(values, reached, n)]
 
+    last = frame.attrs.get("final_of", 1)
+    of = "" if last == 1 else f" of last {last}"
     pretty = pd.DataFrame({
         "rank": range(1, len(frame) + 1), "algorithm": frame.algorithm, "runs": n,
-        "IQM [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in zip(frame.iqm, frame.iqm_low, frame.iqm_high)],
-        "mean [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+        f"IQM{of} [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in zip(frame.iqm, frame.iqm_low, frame.iqm_high)],
+        f"mean{of} [95% CI]": [f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
                           for m, lo, hi in zip(frame["mean"], frame.mean_low, frame.mean_high)],
         f"P({ref} > it) [95% CI]" if ref else "P(improvement)": [
             "" if p is None or p != p else f"{p:.2f} [{lo:.2f}, {hi:.2f}]"

@@ -1,6 +1,6 @@
 """Refresh a study README's tables from its done runs, for studies that grow across sessions.
 
-    python scripts/refresh_study_tables.py results/pen_comparison [--runs-table] [--smoothness 50]
+    python scripts/refresh_study_tables.py results/pen_comparison [--runs-table] [--smoothness 50] [--last 3]
 
 Each markdown table in DIR/README.md is replaced by the output of the `bench table DIR --done`
 variant (plain, --intervals, --curves, --timing) whose columns include all of the README
@@ -11,7 +11,9 @@ which base weights it ran (B2: a checkpoint in DIR/bases/, by its recorded sha25
 earlier weights, from before run.json recorded the digest), and each seed's success at its first
 and last evaluation. ``--smoothness N`` also refreshes the table of `bench smoothness DIR
 --episodes N` (which rolls out the done runs not yet recorded whose checkpoints are on this
-machine, and reports every run's record).
+machine, and reports every run's record). ``--last K`` adds the summary and ranking by each run's mean of
+its last K evaluations (the protocol's metric; their headers say so, so both kinds can stand in
+one README).
 """
 
 from __future__ import annotations
@@ -48,9 +50,10 @@ def tables(lines: list[str]) -> list[tuple[int, int]]:
     return found
 
 
-def bench_tables(study: Path, smoothness_episodes: int | None = None) -> list[list[str]]:
+def bench_tables(study: Path, smoothness_episodes: int | None = None, last: int = 1) -> list[list[str]]:
     """The study's tables as `bench table` (and `bench smoothness`) print them, each as its lines."""
-    commands = [["table", str(study), "--done", *extra] for extra in VARIANTS]
+    variants = [*VARIANTS, *([["--last", str(last)], ["--intervals", "--last", str(last)]] if last > 1 else [])]
+    commands = [["table", str(study), "--done", *extra] for extra in variants]
     if smoothness_episodes:
         commands.append(["smoothness", str(study), "--episodes", str(smoothness_episodes)])
     out = []
@@ -101,10 +104,12 @@ def main() -> None:
     parser.add_argument("study", type=Path)
     parser.add_argument("--runs-table", action="store_true")
     parser.add_argument("--smoothness", type=int, metavar="EPISODES", help="refresh the bench smoothness table too")
+    parser.add_argument("--last", type=int, default=1, metavar="K",
+                        help="also the tables by each run's mean of its last K evaluations")
     args = parser.parse_args()
     readme = args.study / "README.md"
     lines = readme.read_text().splitlines()
-    fresh = bench_tables(args.study, args.smoothness)
+    fresh = bench_tables(args.study, args.smoothness, args.last)
     for first, end in reversed(tables(lines)):
         keep = columns(lines[first])
         if args.runs_table and keep[:2] == ["group", "runs"]:

@@ -612,6 +612,24 @@ def test_the_intervals_table_ranks_iqm_with_cis_improvement_and_sample_efficienc
     assert reference["steps_to_0.8"] is None
 
 
+def test_the_intervals_table_ranks_by_the_mean_of_each_runs_last_evaluations_when_asked(tmp_path):
+    import scipy.stats
+
+    from bench.tables import intervals, render_intervals
+
+    curves = _synthetic(tmp_path)
+    frame = intervals(load_results(tmp_path), reps=200, cache_dir=tmp_path / ".cache", last=2).set_index("algorithm")
+    for method in ("residual_rl", "policy_decorator"):
+        last_two = [np.mean(c[-2:]) for (task, m, seed), c in curves.items() if m == method]
+        assert frame.loc[method, "iqm"] == pytest.approx(scipy.stats.trim_mean(last_two, 0.25))
+        assert frame.loc[method, "mean"] == pytest.approx(np.mean(last_two))
+    md = render_intervals(intervals(load_results(tmp_path), reps=200, last=2), "markdown")
+    assert "IQM of last 2 [95% CI]" in md and "mean of last 2 [95% CI]" in md
+    assert "IQM [95% CI]" in render_intervals(intervals(load_results(tmp_path), reps=200), "markdown")
+    with pytest.raises(BenchError, match="--last must be >= 1"):
+        intervals(load_results(tmp_path), reps=200, last=0)
+
+
 def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_repeats_no_colour(tmp_path):
     from bench.plots import _colors, build_curves
 

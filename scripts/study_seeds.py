@@ -1,0 +1,44 @@
+"""Each run's evaluations in one line: the per-seed view a study README shows beside its tables.
+
+    python scripts/study_seeds.py results/door_screen [--column residual_abs] [--method policy_decorator]
+
+One line per run (done or not) under the folder: ``method (variant) seed=N: 0k 0.52, 25k 0.00, ...``
+with ``success_once`` at every evaluation, or the column named (a diagnostic column of eval.csv,
+such as the residual's mean size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from bench.results import scan_runs
+
+
+def seed_lines(study: Path, column: str = "success_once", method: str | None = None) -> list[str]:
+    lines = []
+    runs = sorted(scan_runs(study), key=lambda r: (r[0]["method"], r[0]["variant"], r[0]["seed"]))
+    for run, evals in runs:
+        if method and run["method"] != method:
+            continue
+        values = []
+        for row in evals:
+            value = float(row.get(column) or "nan")
+            values.append(f"{int(row['env_step']) // 1000}k " + ("-" if math.isnan(value) else f"{value:.2f}"))
+        status = "" if run["status"] == "done" else f" ({run['status']})"
+        lines.append(f"{run['method']} ({run['variant']}) seed={run['seed']}{status}: {', '.join(values)}")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("study", type=Path)
+    parser.add_argument("--column", default="success_once", help="an eval.csv column (default success_once)")
+    parser.add_argument("--method", help="only this method's runs")
+    args = parser.parse_args()
+    print("\n".join(seed_lines(args.study, args.column, args.method)))
+
+
+if __name__ == "__main__":
+    main()
