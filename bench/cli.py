@@ -243,7 +243,7 @@ def cmd_run(args) -> int:
 
     from bench import rundir
     from bench.executors import LocalPool, SlurmOptions, submit_slurm
-    from bench.sweep import expand, parse_seeds
+    from bench.sweep import drop_refused_rollouts, expand, parse_seeds
 
     demos = _task_paths(args.demos, "--demos", default="*")
     if args.obs_mode != "state":
@@ -252,14 +252,14 @@ def cmd_run(args) -> int:
                             ablation=args.ablation, overrides=args.set, steps=args.steps, demos=demos,
                             plugins=args.plugin, variant=args.variant)
     out = Path(args.out)
+    # validate every run's config before any work (a bad --set fails here, in one line), then
+    # leave out (--methods all) or refuse the runs whose method refuses their base's rollout mode
+    given_ckpts = _task_paths(args.base_ckpt, "--base-ckpt")
+    specs, refused = drop_refused_rollouts(specs, given_ckpts, skip=args.methods == "all")
+    skipped = [*skipped, *refused]
     for task, reason in skipped:
         print(f"skipped {task}: {reason}", file=sys.stderr)
     print(f"sweep {out}: {len(specs)} runs", file=sys.stderr)
-    # validate every run's config before any work (a bad --set fails here, in one line)
-    from bench.training import resolve
-
-    for spec in {(s.task, s.method, s.base, s.overrides): s for s in specs}.values():
-        resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps, list(spec.overrides))
     jobs = _jobs(args.jobs) if args.executor == "local" else None
     if args.dry_run:
         return _dry_run(args, specs, skipped, out)
@@ -273,7 +273,7 @@ def cmd_run(args) -> int:
                   "file (`bench train ... --force` redoes one run)", file=sys.stderr)
     # every run ever asked for in OUT (bench status counts the pending)
     rundir.write_sweep(out, sys.argv[1:], skipped, [s.manifest_entry(out) for s in specs])
-    base_ckpts = _prepare_bases(specs, _task_paths(args.base_ckpt, "--base-ckpt"))
+    base_ckpts = _prepare_bases(specs, given_ckpts)
     if args.executor == "slurm":
         options = SlurmOptions(partition=args.partition, time_min=args.time_min, cpus=args.cpus_per_run,
                                gpus=args.gpus, mem_gb=args.mem_gb, parallelism=args.array_parallelism,

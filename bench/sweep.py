@@ -166,6 +166,45 @@ def expand(methods: str, tasks: str, seeds: int | Sequence[int], base: str = "be
     return specs, skipped
 
 
+def drop_refused_rollouts(specs: list[RunSpec], base_ckpts: dict[str, str], skip: bool
+                          ) -> tuple[list[RunSpec], list[tuple[str, str]]]:
+    """Each run's config validated; the runs whose method accepts the rollout mode its base will
+    act in, and the (run, reason) pairs of those it refuses (``Method.refuses_rollout``). The mode is the run's
+    ``base_rollout``, else its ``--base-ckpt`` checkpoint's preferred mode, else ``eval`` (the
+    mode of the bases ``bench run`` trains). ``skip`` (``--methods all``) leaves refused runs
+    out; otherwise the first refusal is the one-line error, before any run starts."""
+    from bench.training import resolve
+    from methods.base.frozen import load_model
+    from methods.method import get_method
+
+    preferred: dict[str, str] = {}
+    configs: dict[tuple, object] = {}
+    kept, skipped = [], []
+    for spec in specs:
+        key = (spec.task, spec.method, spec.base, spec.profile, spec.steps, spec.overrides)
+        if key not in configs:  # validates the run's config: a bad --set fails here, in one line
+            configs[key] = resolve(spec.task, spec.method, spec.base, spec.seed, spec.profile, spec.steps,
+                                   list(spec.overrides))
+        config = configs[key]
+        if not spec.base:
+            kept.append(spec)
+            continue
+        mode = config.base_rollout
+        if mode is None and spec.task in base_ckpts:
+            path = base_ckpts[spec.task]
+            if path not in preferred:
+                preferred[path] = load_model(path, spec.task)[2]["rollout_mode"]
+            mode = preferred[path]
+        why = get_method(spec.method).refuses_rollout(config.method, mode or "eval")
+        if not why:
+            kept.append(spec)
+        elif skip:
+            skipped.append((f"{spec.task} {spec.method} seed {spec.seed}", why))
+        else:
+            raise BenchError(why)
+    return kept, skipped
+
+
 def _split_overrides(overrides: list[str], methods: list[str]) -> tuple[list[str], dict[str, list[str]]]:
     shared, per_method = [], {}
     for item in overrides:

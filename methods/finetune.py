@@ -314,6 +314,16 @@ class BaseActorMethod(BasePolicyMethod):
                     f"bet); {arch} acts in chunks (DIPO fine-tunes Diffusion Policy)")
         return None
 
+    @classmethod
+    def refuses_rollout(cls, cfg, mode: str) -> str | None:
+        if mode == "dropout" and cfg.actor != "fresh":
+            # dropout masks are randomness the actor's log-prob does not know (SAC's entropy, PPO's
+            # ratio), and an actor without them is not the base the step-0 row evaluates
+            return (f"{cls.name} fine-tunes the base as its actor, whose noise must be its only randomness: "
+                    f"this base acts with dropout (base_rollout=dropout or its checkpoint's mode); run it "
+                    f"with --set base_rollout=eval")
+        return None
+
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.fresh = cfg.actor == "fresh"
@@ -321,12 +331,9 @@ class BaseActorMethod(BasePolicyMethod):
             raise BenchError(f"{self.name} fine-tunes a base acting one step at a time; {ctx.base_arch} acts in "
                              f"chunks of {self.chunk} (DIPO fine-tunes Diffusion Policy)")
         self.history = 1 if self.fresh else self.base.history_len
-        if not self.fresh and getattr(self.base, "rollout_mode", "eval") == "dropout":
-            # dropout masks are randomness the actor's log-prob does not know (SAC's entropy, PPO's
-            # ratio), and an actor without them is not the base the step-0 row evaluates
-            raise BenchError(f"{self.name} fine-tunes the base as its actor, whose noise must be its only randomness: "
-                             f"this base acts with dropout (base_rollout=dropout or its checkpoint's mode); run it "
-                             f"with --set base_rollout=eval")
+        why = self.refuses_rollout(cfg, getattr(self.base, "rollout_mode", "eval"))
+        if why:
+            raise BenchError(why)
 
     @property
     def base_at_step0(self) -> bool:

@@ -241,6 +241,13 @@ class Method:
         methods with this reason."""
         return None
 
+    @classmethod
+    def refuses_rollout(cls, cfg, mode: str) -> str | None:
+        """Why this method, with method config ``cfg``, cannot run on a base acting in rollout
+        mode ``mode`` (``eval`` or ``dropout``; None: it can). Checked when a sweep starts, once
+        the base checkpoints are known; ``bench run --methods all`` skips such runs."""
+        return None
+
     def make_agent(self, sac_cfg):
         """The agent that replaces SAC's on the off-policy loop (DIPO's), or None for SAC. It has
         ``SACAgent``'s interface: ``update(batch, method, generator, actor) -> losses``,
@@ -360,6 +367,29 @@ class Method:
 
     def load_eval_state(self, state: dict) -> None:
         pass
+
+
+class ChunkQueue:
+    """Per-env queues of executed action chunks, each refilled when it runs out: the evaluation
+    of a method that executes chunks of its own (DIPO's fine-tuned sampler, DSRL's steered base)."""
+
+    def __init__(self, envs: int, chunk: int, act_dim: int):
+        self.actions = torch.zeros(envs, chunk, act_dim)
+        self.pos = torch.full((envs,), chunk, dtype=torch.long)  # empty: the first step fills it
+
+    def step(self, refill) -> torch.Tensor:
+        """(envs, A): each env's next action; ``refill(need)`` gives the (n, chunk, A) new chunks
+        of the envs in boolean mask ``need``, whose queues ran out."""
+        need = self.pos >= self.actions.shape[1]
+        if need.any():
+            self.actions[need] = refill(need)
+            self.pos[need] = 0
+        action = self.actions[torch.arange(len(self.pos)), self.pos]
+        self.pos += 1
+        return action
+
+    def reset(self, mask: torch.Tensor) -> None:
+        self.pos[mask] = self.actions.shape[1]
 
 
 class BasePolicyMethod(Method):

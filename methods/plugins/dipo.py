@@ -18,7 +18,7 @@ import torch
 
 from methods.dipo import ActionMemory, DIPOAgent
 from methods.finetune import add_adapters
-from methods.method import EVAL_BASE, ActOut, BasePolicyMethod, register_method
+from methods.method import EVAL_BASE, ActOut, BasePolicyMethod, ChunkQueue, register_method
 
 
 @dataclass
@@ -65,8 +65,7 @@ class DIPO(BasePolicyMethod):
         self.memory = ActionMemory({"obs": self.obs_dim, "window": self.window_dim,
                                     "sequence": model.config.pred_horizon * self.act_dim})
         self.eval_generator = torch.Generator().manual_seed(ctx.seed + 104729)
-        self._eval_queue = torch.zeros(ctx.eval_envs, self.chunk, self.act_dim)
-        self._eval_pos.fill_(self.chunk)  # empty: the next step samples a chunk
+        self._eval_chunks = ChunkQueue(ctx.eval_envs, self.chunk, self.act_dim)
 
     def extra_fields(self) -> dict[str, int]:
         return {"window": self.window_dim, "window_next": self.window_dim}
@@ -101,17 +100,12 @@ class DIPO(BasePolicyMethod):
         if mode == EVAL_BASE:
             return self.eval_base.act(obs)
         self.eval_base.push(obs)
-        need = self._eval_pos >= self.chunk
-        if need.any():
-            _, self._eval_queue[need] = self._chunk(self.eval_base.window()[need].flatten(1), self.eval_generator)
-            self._eval_pos[need] = 0
-        action = self._eval_queue[torch.arange(len(obs)), self._eval_pos]
-        self._eval_pos += 1
-        return action
+        return self._eval_chunks.step(lambda need: self._chunk(self.eval_base.window()[need].flatten(1),
+                                                               self.eval_generator)[1])
 
     def reset_eval(self, mask):
         self.eval_base.reset(mask)
-        self._eval_pos[mask] = self.chunk
+        self._eval_chunks.reset(mask)
 
     def train_metrics(self) -> dict[str, float]:
         return {"memory_rows": float(len(self.memory))}

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import torch
 
 from methods.dsrl import NoiseAliasedAgent, noise_policy
-from methods.method import EVAL_BASE, WARMUP, ActOut, BasePolicyMethod, register_method
+from methods.method import EVAL_BASE, WARMUP, ActOut, BasePolicyMethod, ChunkQueue, register_method
 
 
 @dataclass
@@ -102,8 +102,7 @@ class DSRL(BasePolicyMethod):
         model = self.base.model
         self.magnitude = cfg.action_magnitude
         self.horizon = model.config.pred_horizon
-        self._eval_queue = torch.zeros(ctx.eval_envs, self.chunk, self.act_dim)
-        self._eval_pos.fill_(self.chunk)  # empty: the next step samples a chunk
+        self._eval_chunks = ChunkQueue(ctx.eval_envs, self.chunk, self.act_dim)
         self._decoder, self._center, self._half = model, self.base.norm.act_center, self.base.norm.act_half_range
 
     @property
@@ -144,18 +143,11 @@ class DSRL(BasePolicyMethod):
         if mode == EVAL_BASE:
             return self.eval_base.act(obs)
         self.eval_base.push(obs)
-        need = self._eval_pos >= self.chunk
-        if need.any():
-            _, w = self._noise(obs[need], mode)
-            self._eval_queue[need] = self.eval_base.chunk_from_noise(w, need)
-            self._eval_pos[need] = 0
-        action = self._eval_queue[torch.arange(len(obs)), self._eval_pos]
-        self._eval_pos += 1
-        return action
+        return self._eval_chunks.step(lambda need: self.eval_base.chunk_from_noise(self._noise(obs[need], mode)[1], need))
 
     def reset_eval(self, mask):
         self.eval_base.reset(mask)
-        self._eval_pos[mask] = self.chunk
+        self._eval_chunks.reset(mask)
 
     def decode(self, window: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """(B, chunk * A) env actions: the base's DDIM chunk from initial noise ``noise`` (B,

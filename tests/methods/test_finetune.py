@@ -205,3 +205,31 @@ def test_a_chunked_base_is_refused_before_any_work_and_skipped_by_all_with_the_r
     assert sorted(name.split()[1] for name, _ in skipped) == ["calql", "fish", "ppo_finetune", "rlpd", "rot",
                                                                "sac_finetune"]
     assert all("acts in chunks" in reason or "backbone=ppo" in reason for _, reason in skipped)
+
+
+def test_a_sweep_on_a_dropout_base_skips_the_fine_tuners_with_all_and_refuses_them_by_name(tmp_path):
+    import subprocess
+    import sys
+
+    from bench.sweep import drop_refused_rollouts, expand
+
+    model, stats, _ = load_model(tiny_base(tmp_path, arch="bet", **BET), DOOR)
+    prefers = save_checkpoint(tmp_path / "prefers.pt", model, stats, DOOR, rollout_mode="dropout")
+    specs, _ = expand("all", DOOR, 1, base="bet")
+    kept, skipped = drop_refused_rollouts(specs, {DOOR: str(prefers)}, skip=True)
+    fine_tuners = ["calql", "rlpd", "rot", "sac_finetune"]  # ppo_finetune: the SAC backbone's expand left it out
+    assert sorted(name.split()[1] for name, _ in skipped) == fine_tuners
+    assert all(reason.endswith("--set base_rollout=eval") for _, reason in skipped)
+    assert {s.method for s in kept} == {s.method for s in specs} - set(fine_tuners)  # residuals, JSRL, FISH, base
+    assert drop_refused_rollouts(specs, {}, skip=True)[1] == []  # a base bench trains acts in eval mode
+    asked, _ = expand("all", DOOR, 1, base="bet", overrides=["base_rollout=eval"])
+    assert drop_refused_rollouts(asked, {DOOR: str(prefers)}, skip=True)[1] == []
+    named, _ = expand("rot,policy_decorator", DOOR, 1, base="bet")
+    with pytest.raises(BenchError, match=r"^rot fine-tunes the base as its actor.*--set base_rollout=eval$"):
+        drop_refused_rollouts(named, {DOOR: str(prefers)}, skip=False)
+    dry = subprocess.run([sys.executable, "-m", "bench.cli", "run", "--methods", "all", "--tasks", DOOR, "--base", "bet",
+                          "--seeds", "1", "--base-ckpt", f"{DOOR}={prefers}", "--out", str(tmp_path / "out"),
+                          "--dry-run"], capture_output=True, text=True)
+    assert dry.returncode == 0, dry.stderr
+    assert f"skipped {DOOR} sac_finetune seed 0: sac_finetune fine-tunes the base as its actor" in dry.stderr
+    assert "sac_finetune" not in dry.stdout and "policy_decorator" in dry.stdout
