@@ -105,7 +105,7 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
             if cell is None:
                 continue
             steps = np.asarray(cell.columns, dtype=float)
-            mean, std = cell.mean().to_numpy(), cell.std(ddof=0).to_numpy()
+            mean, std = cell.mean().to_numpy(), cell.std(ddof=1).fillna(0).to_numpy()  # sample sd; one seed: no band
             ax.plot(steps, mean, color=colors[label], label=label, lw=1.8)
             ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.18, lw=0)
         starts = task_rows.iloc[:, 0].groupby(level=["method", "variant"]).mean()
@@ -252,7 +252,7 @@ def build_final(curves: pd.DataFrame, by_variant: bool = False):
             x = i - 0.4 + width * (j + 0.5)
             xs.append(x)
             means.append(final.mean())
-            stds.append(final.std())
+            stds.append(final.std(ddof=1) if len(final) > 1 else 0.0)
             dot_x += list(x + rng.uniform(-width * 0.25, width * 0.25, len(final)))
             dot_y += list(final)
         if xs:

@@ -225,7 +225,7 @@ def timing(root, warn=print) -> pd.DataFrame:
     grouped = frame.groupby(["task", "method", "variant"])
     out = grouped[cols].mean()
     out.insert(0, "seeds", grouped.size())
-    out.insert(2, "s_per_1k_std", grouped["s_per_1k"].std(ddof=0))
+    out.insert(2, "s_per_1k_std", grouped["s_per_1k"].std(ddof=1))  # sample sd, as the summary's; one run: none
     out["paused_runs"] = grouped["paused_seconds"].agg(lambda p: int((p > 0).sum()))
     out["paused_seconds"] = grouped["paused_seconds"].sum()
     out["cpu"] = grouped["cpu"].agg(lambda c: ", ".join(sorted(set(c))))
@@ -241,7 +241,7 @@ def render_timing(frame: pd.DataFrame, fmt: str) -> str:
         return machine_readable(frame, fmt)
     pretty = pd.DataFrame({
         "task": frame.task, "method": frame.method, "variant": frame.variant, "n": frame.seeds,
-        "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
+        "s / 1k env steps": [f"{m:.1f} ± {s:.1f}" if s == s else f"{m:.1f}" for m, s in zip(frame.s_per_1k, frame.s_per_1k_std)],
         "x policy_decorator": ratio_text(frame.vs_policy_decorator),
         "collect": frame.collect_per_1k.map("{:.1f}".format), "update": frame.update_per_1k.map("{:.1f}".format),
         "eval": frame.eval_per_1k.map("{:.1f}".format), "loop env-steps/s": frame.loop_sps.map("{:.0f}".format),

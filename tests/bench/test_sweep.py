@@ -489,7 +489,7 @@ def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_
             (run / "run.json").write_text(json.dumps(info))
     frame = timing(tmp_path)
     pd_row = frame[frame.method == "policy_decorator"].iloc[0]
-    assert pd_row.seeds == 2 and pd_row.s_per_1k == pytest.approx(6.0) and pd_row.s_per_1k_std == pytest.approx(1.0)
+    assert pd_row.seeds == 2 and pd_row.s_per_1k == pytest.approx(6.0) and pd_row.s_per_1k_std == pytest.approx(np.std([5.0, 7.0], ddof=1))
     assert pd_row.update_per_1k == pytest.approx(4.0) and pd_row.cpu == "Test CPU"
     assert frame[frame.method == "sac_finetune"].iloc[0].vs_policy_decorator == pytest.approx(2.5)
     text = render_timing(frame, "markdown")
