@@ -493,7 +493,7 @@ def test_the_timing_table_is_seconds_per_1k_env_steps_from_the_runs_records(tmp_
     assert pd_row.update_per_1k == pytest.approx(4.0) and pd_row.cpu == "Test CPU"
     assert frame[frame.method == "sac_finetune"].iloc[0].vs_policy_decorator == pytest.approx(2.5)
     text = render_timing(frame, "markdown")
-    assert "| 6.0 ± 1.0 | 1.00x |" in text and "| 15.0 ± 0.0 | 2.50x |" in text
+    assert "| 6.0 ± 1.4 | 1.00x |" in text and "| 15.0 ± 0.0 | 2.50x |" in text
     other = tmp_path / "adroit/Door/sac_finetune/mlp/seed=0"  # a task without policy_decorator: no ratio
     shutil.copytree(tmp_path / "adroit/Pen/sac_finetune/mlp/seed=0", other)
     info = json.loads((other / "run.json").read_text())
