@@ -3,12 +3,15 @@
     python scripts/pin_base.py pin --run-dir $BENCH_DATA/base/adroit/Door/bet/<key> \
         --out results/bases/door --name bet --command "bench train-base ..."
     python scripts/pin_base.py table results/bases      # the README's table, from pin.json files
+    python scripts/pin_base.py selection results/bases/door/context20   # a run's selection evaluations
 
 ``pin`` copies the run's selected checkpoint (``best.pt``) to ``OUT/NAME.pt`` and writes
 ``OUT/NAME.json``: its sha256, the store key, the selection and the 100 fresh episodes' success,
 training time, CPU and the exact command. ``table`` renders one row per pinned base from those
 files and, where ``OUT/robustness/probe_<label>_<mode>.json`` exists for the pinned checkpoint
 (``scripts/base_robustness.py``), its probe row, beside the paper's base success (``tab:bet_modified``).
+``selection`` renders a training run's selection evaluations (its ``evals.csv`` and the batch
+size in its ``config.json``) as a table: step, samples seen, success.
 """
 
 from __future__ import annotations
@@ -72,6 +75,22 @@ def table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def selection(folder: Path) -> str:
+    """Step, training samples seen and selection success of each evaluated checkpoint."""
+    import csv
+
+    batch = json.loads((folder / "config.json").read_text())["config"]["optim"]["batch_size"]
+    rows = list(csv.DictReader((folder / "evals.csv").open()))
+    best = max(float(r["success_once"]) for r in rows)
+    cells = [(f"{int(r['step']):,}", f"{int(r['step']) * batch / 1e6:.1f}M",
+              f"**{float(r['success_once']):.0%}**" if float(r["success_once"]) == best else f"{float(r['success_once']):.0%}")
+             for r in rows]
+    lines = [["step", *[c[0] for c in cells]], ["samples", *[c[1] for c in cells]],
+             [f"selection success ({rows[0]['episodes']} ep.)", *[c[2] for c in cells]]]
+    text = [f"| {' | '.join(lines[0])} |", "|" + "---|" * len(lines[0])]
+    return "\n".join(text + [f"| {' | '.join(line)} |" for line in lines[1:]]) + "\n"
+
+
 ALPHA = {"adroit/Door": 0.3, "adroit/Pen": 0.3, "adroit/Hammer": 0.3, "adroit/Relocate": 0.2,
          "maniskill/StackCube": 0.03}  # the paper's residual bound for a BeT base (tab:hp)
 
@@ -101,9 +120,13 @@ def main() -> None:
     p.add_argument("--label", default=None, help="its label in OUT/robustness (the probe row of the table)")
     t = sub.add_parser("table")
     t.add_argument("root", type=Path)
+    e = sub.add_parser("selection")
+    e.add_argument("folder", type=Path, help="a folder with a run's evals.csv and config.json")
     args = parser.parse_args()
     if args.command == "pin":
         print(json.dumps(pin(args.run_dir, args.out, args.name, args.train_command, args.label), indent=2))
+    elif args.command == "selection":
+        print(selection(args.folder), end="")
     else:
         text = table(args.root)
         atomic_write(args.root / "table.md", text)

@@ -50,3 +50,17 @@ def test_the_pinned_bases_table_reads_each_pin_and_its_probe_at_the_papers_alpha
     line = next(x for x in done.stdout.splitlines() if x.startswith("| adroit/Door"))
     assert "| 9.2M (step 4500 of 5000) | 74% | 78% | 70% / 66% / 10%, 10% (100 ep.) | dropout |" in line
     assert "`abababababab`" in line and "2.0 h" in line
+
+
+def test_the_selection_table_gives_each_checkpoints_samples_and_marks_the_best(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps({"config": {"optim": {"batch_size": 2048}}}))
+    (tmp_path / "evals.csv").write_text("step,wall_time,checkpoint,success_once,success_at_end,return,length,episodes\n"
+                                        "250,1.0,step250.pt,0.04,0.04,0.04,298.5,100\n"
+                                        "750,3.0,step750.pt,0.47,0.47,0.47,253.6,100\n"
+                                        "1000,4.0,step1000.pt,0.37,0.37,0.37,264.7,100\n")
+    done = subprocess.run([sys.executable, "scripts/pin_base.py", "selection", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["| step | 250 | 750 | 1,000 |", "|---|---|---|---|",
+                                        "| samples | 0.5M | 1.5M | 2.0M |",
+                                        "| selection success (100 ep.) | 4% | **47%** | 37% |"]
