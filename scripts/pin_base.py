@@ -3,15 +3,15 @@
     python scripts/pin_base.py pin --run-dir $BENCH_DATA/base/adroit/Door/bet/<key> \
         --out results/bases/door --name bet --command "bench train-base ..."
     python scripts/pin_base.py table results/bases      # the README's table, from pin.json files
-    python scripts/pin_base.py selection results/bases/door/context20   # a run's selection evaluations
+    python scripts/pin_base.py selection results/bases/pen/bet_evals.csv   # a run's selection evaluations
 
 ``pin`` copies the run's selected checkpoint (``best.pt``) to ``OUT/NAME.pt`` and writes
 ``OUT/NAME.json``: its sha256, the store key, the selection and the 100 fresh episodes' success,
 training time, CPU and the exact command. ``table`` renders one row per pinned base from those
 files and, where ``OUT/robustness/probe_<label>_<mode>.json`` exists for the pinned checkpoint
 (``scripts/base_robustness.py``), its probe row, beside the paper's base success (``tab:bet_modified``).
-``selection`` renders a training run's selection evaluations (its ``evals.csv`` and the batch
-size in its ``config.json``) as a table: step, samples seen, success.
+``selection`` renders a training run's selection evaluations as a table: step, samples seen,
+success.
 """
 
 from __future__ import annotations
@@ -75,16 +75,24 @@ def table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def selection(folder: Path) -> str:
-    """Step, training samples seen and selection success of each evaluated checkpoint."""
+def selection(evals: Path) -> str:
+    """Step, training samples seen and selection success of each evaluated checkpoint of a run,
+    from its evals.csv (a training run's, or a pinned base's ``NAME_evals.csv``); the batch size
+    from the run's config.json beside it, or the pin record ``NAME.json``."""
     import csv
 
-    batch = json.loads((folder / "config.json").read_text())["config"]["optim"]["batch_size"]
-    rows = list(csv.DictReader((folder / "evals.csv").open()))
-    best = max(float(r["success_once"]) for r in rows)
-    cells = [(f"{int(r['step']):,}", f"{int(r['step']) * batch / 1e6:.1f}M",
-              f"**{float(r['success_once']):.0%}**" if float(r["success_once"]) == best else f"{float(r['success_once']):.0%}")
-             for r in rows]
+    config, record = evals.parent / "config.json", evals.parent / f"{evals.stem.removesuffix('_evals')}.json"
+    if config.exists():
+        batch = json.loads(config.read_text())["config"]["optim"]["batch_size"]
+    elif record.exists():
+        batch = json.loads(record.read_text())["batch_size"]
+    else:
+        sys.exit(f"pin_base.py: no {config.name} or {record.name} beside {evals} for the batch size")
+    rows = list(csv.DictReader(evals.open()))
+    success = [float(r["success_once"]) for r in rows]
+    best = success.index(max(success))  # the first maximum: the one training selects
+    cells = [(f"{int(r['step']):,}", f"{int(r['step']) * batch / 1e6:.1f}M", f"**{v:.0%}**" if i == best else f"{v:.0%}")
+             for i, (r, v) in enumerate(zip(rows, success))]
     lines = [["step", *[c[0] for c in cells]], ["samples", *[c[1] for c in cells]],
              [f"selection success ({rows[0]['episodes']} ep.)", *[c[2] for c in cells]]]
     text = [f"| {' | '.join(lines[0])} |", "|" + "---|" * len(lines[0])]
@@ -121,12 +129,12 @@ def main() -> None:
     t = sub.add_parser("table")
     t.add_argument("root", type=Path)
     e = sub.add_parser("selection")
-    e.add_argument("folder", type=Path, help="a folder with a run's evals.csv and config.json")
+    e.add_argument("evals", type=Path, help="a run's evals.csv (or a pinned base's NAME_evals.csv)")
     args = parser.parse_args()
     if args.command == "pin":
         print(json.dumps(pin(args.run_dir, args.out, args.name, args.train_command, args.label), indent=2))
     elif args.command == "selection":
-        print(selection(args.folder), end="")
+        print(selection(args.evals), end="")
     else:
         text = table(args.root)
         atomic_write(args.root / "table.md", text)

@@ -58,9 +58,15 @@ def test_the_selection_table_gives_each_checkpoints_samples_and_marks_the_best(t
                                         "250,1.0,step250.pt,0.04,0.04,0.04,298.5,100\n"
                                         "750,3.0,step750.pt,0.47,0.47,0.47,253.6,100\n"
                                         "1000,4.0,step1000.pt,0.37,0.37,0.37,264.7,100\n")
-    done = subprocess.run([sys.executable, "scripts/pin_base.py", "selection", str(tmp_path)], cwd=ROOT,
+    done = subprocess.run([sys.executable, "scripts/pin_base.py", "selection", str(tmp_path / "evals.csv")], cwd=ROOT,
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["| step | 250 | 750 | 1,000 |", "|---|---|---|---|",
                                         "| samples | 0.5M | 1.5M | 2.0M |",
                                         "| selection success (100 ep.) | 4% | **47%** | 37% |"]
+    (tmp_path / "config.json").unlink()  # a pinned base: the batch size from its pin record
+    (tmp_path / "evals.csv").rename(tmp_path / "bet_evals.csv")
+    (tmp_path / "bet.json").write_text(json.dumps({"batch_size": 256}))
+    done = subprocess.run([sys.executable, "scripts/pin_base.py", "selection", str(tmp_path / "bet_evals.csv")],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.stdout.splitlines()[2] == "| samples | 0.1M | 0.2M | 0.3M |"
