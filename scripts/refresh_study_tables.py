@@ -13,7 +13,8 @@ and last evaluation. ``--smoothness N`` also refreshes the table of `bench smoot
 --episodes N` (which rolls out the done runs not yet recorded whose checkpoints are on this
 machine, and reports every run's record). ``--last K`` adds the summary and ranking by each run's mean of
 its last K evaluations (the protocol's metric; their headers say so, so both kinds can stand in
-one README).
+one README). A fenced block right after a line naming ``scripts/study_seeds.py DIR`` (with no
+other option) gets that script's per-seed lines.
 """
 
 from __future__ import annotations
@@ -99,6 +100,30 @@ def runs_table(study: Path) -> list[str]:
     return lines
 
 
+def seed_blocks(lines: list[str], study: Path) -> list[str]:
+    """Each fenced block after a line that names `scripts/study_seeds.py` for this study, refilled."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from study_seeds import seed_lines
+
+    out, i = [], 0
+    while i < len(lines):
+        out.append(lines[i])
+        if "scripts/study_seeds.py" in lines[i] and "--" not in lines[i].split("study_seeds.py", 1)[1].split("`")[0]:
+            j = i + 1
+            while j < len(lines) and not lines[j].startswith("```"):
+                out.append(lines[j])
+                j += 1
+            end = next((k for k in range(j + 1, len(lines)) if lines[k].startswith("```")), None)
+            if j < len(lines) and end is not None:
+                out += [lines[j], *seed_lines(study), lines[end]]
+                i = end + 1
+                continue
+            i = j
+            continue
+        i += 1
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("study", type=Path)
@@ -118,6 +143,7 @@ def main() -> None:
         match = [t for t in fresh if set(keep) <= set(columns(t[0]))]
         if match:
             lines[first:end] = project(match[0], keep)
+    lines = seed_blocks(lines, args.study)
     tmp = readme.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(readme)

@@ -2,7 +2,7 @@
 
     python scripts/study_seeds.py results/door_screen [--column residual_abs] [--method policy_decorator]
 
-One line per run (done or not) under the folder: ``method (variant) seed=N: 0k 0.52, 25k 0.00, ...``
+One line per run under the folder that has evaluated (done or not): ``method (variant) seed=N: 0k 0.52, 25k 0.00, ...``
 with ``success_once`` at every evaluation, or the column named (a diagnostic column of eval.csv,
 such as the residual's mean size).
 """
@@ -20,12 +20,14 @@ def seed_lines(study: Path, column: str = "success_once", method: str | None = N
     lines = []
     runs = sorted(scan_runs(study), key=lambda r: (r[0]["method"], r[0]["variant"], r[0]["seed"]))
     for run, evals in runs:
-        if method and run["method"] != method:
+        if (method and run["method"] != method) or not evals:  # runs not started have nothing to show
             continue
         values = []
         for row in evals:
             value = float(row.get(column) or "nan")
-            values.append(f"{int(row['env_step']) // 1000}k " + ("-" if math.isnan(value) else f"{value:.2f}"))
+            step = int(row["env_step"])
+            at = f"{step // 1000}k" if step % 1000 == 0 else f"{step:,}"
+            values.append(f"{at} " + ("-" if math.isnan(value) else f"{value:.2f}"))
         status = "" if run["status"] == "done" else f" ({run['status']})"
         lines.append(f"{run['method']} ({run['variant']}) seed={run['seed']}{status}: {', '.join(values)}")
     return lines

@@ -38,3 +38,21 @@ def test_a_readme_table_is_rewritten_from_the_done_runs_on_its_own_columns_and_t
         "|---|---|---|---|",
         "| policy_decorator (mlp) | 2 | ?, B1 (seeds 0, 1) | 0: 0.50 -> 0.80; 1: 0.50 -> 0.60 |",
         "| residual_rl (mlp) | 1 | ?, B1 (seeds 0) | 0: 0.50 -> 0.20 |"]
+
+
+def test_the_last_three_tables_and_the_per_seed_block_are_refreshed_beside_the_final_ones(tmp_path):
+    steps = np.array([0, 100, 200, 300])
+    for seed, curve in enumerate([[0.5, 0.6, 0.7, 0.8], [0.5, 0.2, 0.4, 0.9]]):
+        write_run(tmp_path / "adroit/Pen/policy_decorator/mlp" / f"seed={seed}", "adroit/Pen", "policy_decorator",
+                  seed, np.array(curve), steps)
+    final = ["| method | n | base -> final ± sd |", "|---|---|---|", "| x | 1 | stale |"]
+    last = ["| method | n | base -> mean of last 3 ± sd |", "|---|---|---|", "| x | 1 | stale |"]
+    seeds = ["Per seed (`python scripts/study_seeds.py results/x`):", "", "```", "stale", "```"]
+    (tmp_path / "README.md").write_text("\n".join(final + [""] + last + [""] + seeds) + "\n")
+    subprocess.run([sys.executable, str(ROOT / "scripts/refresh_study_tables.py"), str(tmp_path), "--last", "3"],
+                   check=True, cwd=ROOT)
+    lines = (tmp_path / "README.md").read_text().splitlines()
+    assert lines[2] == "| policy_decorator | 2 | 0.50 -> 0.85 ± 0.07 |"  # finals 0.8 and 0.9
+    assert lines[6] == "| policy_decorator | 2 | 0.50 -> 0.60 ± 0.14 |"  # last three: 0.7 and 0.5
+    assert lines[8:] == seeds[:3] + ["policy_decorator (mlp) seed=0: 0k 0.50, 100 0.60, 200 0.70, 300 0.80",
+                                     "policy_decorator (mlp) seed=1: 0k 0.50, 100 0.20, 200 0.40, 300 0.90", "```"]
