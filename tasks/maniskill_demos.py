@@ -262,15 +262,18 @@ def _worker_pool(workers: int, env_id: str, control_mode: str) -> Iterator[Proce
             f"a demo worker process for {env_id} died (it crashed or was killed, e.g. for lack of "
             "memory; then fewer --workers help)") from None
     finally:
-        processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle before 3.14
-        pool.shutdown(wait=False, cancel_futures=True)
+        # No public handles to the workers or the manager thread before 3.14.
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        manager = getattr(pool, "_executor_manager_thread", None)
+        pool.shutdown(wait=False, cancel_futures=True)  # forgets the manager thread
         for process in processes:
             process.terminate()
         for process in processes:
             process.join()
-        # Join the manager thread too: left running, it closes its wake-up pipe while the
-        # interpreter's exit hook writes to it (a traceback at exit on CPython 3.11).
-        pool.shutdown(wait=True)
+        # Join the manager thread too: left running, it may close its wake-up pipe while the
+        # interpreter's exit hook writes to it (EBADF, a traceback at exit on CPython 3.11).
+        if manager is not None:
+            manager.join()
 
 
 def _progress_bar(total: int, label: str, enabled: bool):

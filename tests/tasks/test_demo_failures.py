@@ -43,6 +43,8 @@ def test_missing_vulkan_driver_is_one_line_before_any_worker(tmp_path):
 
 WORKERS_WITHOUT_DRIVER = """
     import os
+    import threading
+    from concurrent.futures.process import _ExecutorManagerThread
     from tasks.demos import obtain
     from tasks.errors import EnvironmentProblem
     from tasks.maniskill import require_render_device
@@ -54,6 +56,10 @@ WORKERS_WITHOUT_DRIVER = """
             obtain("maniskill/StackCube", num=4, workers=2, progress=False)
         except EnvironmentProblem as error:
             print("EnvironmentProblem:", error)
+        # A pool manager thread still alive here races the exit hook for its wake-up pipe
+        # (CPython 3.11: "OSError: Bad file descriptor" at exit, now and then).
+        managers = [t for t in threading.enumerate() if isinstance(t, _ExecutorManagerThread)]
+        print("manager threads left:", len(managers))
 """
 
 
@@ -61,7 +67,7 @@ def test_workers_that_cannot_start_stop_the_pool_in_one_line(tmp_path):
     out, seconds = _run(_script(tmp_path, WORKERS_WITHOUT_DRIVER.format(driver=MISSING_DRIVER)), tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("EnvironmentProblem: no usable Vulkan device"), out.stdout + out.stderr
-    assert len(out.stdout.strip().splitlines()) == 1
+    assert out.stdout.strip().splitlines()[1:] == ["manager threads left: 0"], out.stdout
     assert "Traceback" not in out.stderr and "svulkan2" not in out.stderr, out.stderr
     assert seconds < 90
 
