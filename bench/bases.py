@@ -109,6 +109,7 @@ def dataset_fingerprint(dataset: DemoDataset) -> str:
 
 # Options added after bases were cached: at these defaults they leave a base's key as it was.
 LATER_OPTIONS = {("eval", "rollout_mode"): "eval", ("optim", "obs_noise"): 0.0, ("optim", "obs_std_floor"): 0.0,
+                 ("optim", "obs_zscore"): True,
                  ("model", "tanh_head"): False, ("model", "action_scale"): 1.0}
 
 

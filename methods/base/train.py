@@ -51,6 +51,8 @@ class OptimConfig:
         sub-millimetre change into a z-score far outside training; the floor is stored with the
         checkpoint's statistics, so every rollout of the base sees the same scaling. (Measured:
         it does not make the StackCube BeT less fragile; docs/base-policies.md, "Observation std floor".)
+    obs_zscore: z-score the observations by the dataset's statistics (False: the env's raw values,
+        as the official ManiSkill code trains; the checkpoint then stores mean 0 and std 1).
     """
 
     steps: int = 1000
@@ -63,6 +65,7 @@ class OptimConfig:
     grad_clip: float = 10.0
     obs_noise: float = 0.0
     obs_std_floor: float = 0.0
+    obs_zscore: bool = True
 
 
 @dataclass
@@ -152,6 +155,8 @@ def resolve_config(arch: str, spec: TaskSpec, profile: str, overrides: list[str]
     if config.optim.obs_noise < 0 or config.optim.obs_std_floor < 0:
         raise BenchError(f"optim.obs_noise and optim.obs_std_floor must be >= 0, got "
                          f"{config.optim.obs_noise} and {config.optim.obs_std_floor}")
+    if not config.optim.obs_zscore and config.optim.obs_std_floor:
+        raise BenchError("optim.obs_std_floor applies to z-scored observations; drop it with optim.obs_zscore=False")
     if config.eval.every < 1 or config.eval.episodes < 1 or config.eval.envs < 1:
         raise BenchError("eval.every, eval.episodes and eval.envs must be >= 1")
     if config.eval.model_split not in ("source", "target", "all"):
@@ -342,9 +347,12 @@ def _ema_update(ema: BaseModel, model: BaseModel, decay: float) -> None:
 
 
 def training_stats(dataset: DemoDataset, optim: OptimConfig) -> NormStats:
-    """The dataset's statistics with ``optim.obs_std_floor`` applied (the same values at 0)."""
-    floored = np.maximum(dataset.stats.obs_std, optim.obs_std_floor).astype(np.float32)
-    return replace(dataset.stats, obs_std=floored)
+    """The dataset's statistics with ``optim.obs_std_floor`` applied (the same values at 0), or
+    the identity on observations without ``optim.obs_zscore``."""
+    stats = dataset.stats
+    if not optim.obs_zscore:
+        return replace(stats, obs_mean=np.zeros_like(stats.obs_mean), obs_std=np.ones_like(stats.obs_std))
+    return replace(stats, obs_std=np.maximum(stats.obs_std, optim.obs_std_floor).astype(np.float32))
 
 
 def _evaluate(model: BaseModel, stats: NormStats, env, episodes: int, seed: int, mode: str = "eval") -> dict:
