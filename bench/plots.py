@@ -107,7 +107,9 @@ def build_curves(curves: pd.DataFrame, algos: list[tuple[str, str, str]] | None 
             steps = np.asarray(cell.columns, dtype=float)
             mean, std = cell.mean().to_numpy(), cell.std(ddof=1).fillna(0).to_numpy()  # sample sd; one seed: no band
             ax.plot(steps, mean, color=colors[label], label=label, lw=1.8)
-            ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.18, lw=0)
+            # a success rate's band stays in [0, 1] where seeds split (0 and 1: sd 0.7)
+            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=colors[label],
+                            alpha=0.18, lw=0)
         starts = task_rows.iloc[:, 0].groupby(level=["method", "variant"]).mean()
         # one base line only where every curve starts from the same base (the fine-tuners' modified
         # base starts elsewhere) and the base's own curve is not drawn

@@ -630,6 +630,19 @@ def test_the_intervals_table_ranks_by_the_mean_of_each_runs_last_evaluations_whe
         intervals(load_results(tmp_path), reps=200, last=0)
 
 
+def test_a_curve_band_stays_within_zero_and_one_where_seeds_split(tmp_path):
+    from bench.plots import build_curves
+
+    steps = np.array([0, 100, 200])
+    for seed, curve in enumerate([[0.5, 1.0, 0.0], [0.5, 0.0, 1.0]]):  # mean 0.5, sd 0.71 at 100 and 200
+        write_run(tmp_path / "adroit/Door/policy_decorator/bet" / f"seed={seed}", "adroit/Door", "policy_decorator",
+                  seed, np.array(curve), steps)
+    fig = build_curves(align(load_results(tmp_path), warn=lambda *a, **k: None))
+    (band,) = fig.axes[0].collections
+    ys = np.concatenate([path.vertices[:, 1] for path in band.get_paths()])
+    assert ys.min() == pytest.approx(0.0) and ys.max() == pytest.approx(1.0)
+
+
 def test_a_curve_figure_names_off_variant_methods_draws_no_second_base_line_and_repeats_no_colour(tmp_path):
     from bench.plots import _colors, build_curves
 
