@@ -110,6 +110,26 @@ def test_the_observation_std_floor_is_stored_with_the_checkpoint(capsys, door_fi
     assert "optim.obs_std_floor must be >= 0" in capsys.readouterr().err
 
 
+def test_raw_observations_store_the_identity_scaling_with_the_checkpoint(capsys, door_file):
+    import numpy as np
+
+    plain = train(capsys, door_file)
+    raw = train(capsys, door_file, "--set", "optim.obs_zscore=False")
+    assert raw["run_dir"] != plain["run_dir"]
+    norms = {name: load_frozen_policy(r["checkpoint"], num_envs=1, task_id="adroit/Door").norm
+             for name, r in (("plain", plain), ("raw", raw))}
+    assert np.abs(norms["plain"].obs_mean.numpy()).max() > 0.1
+    np.testing.assert_array_equal(norms["raw"].obs_mean.numpy(), 0.0)
+    np.testing.assert_array_equal(norms["raw"].obs_std.numpy(), 1.0)
+    np.testing.assert_array_equal(norms["raw"].act_center.numpy(), norms["plain"].act_center.numpy())  # actions as before
+    spec = get_task("adroit/Door")
+    assert run_key(spec, resolve_config("mlp", spec, "quick", ["optim.steps=20", "optim.obs_zscore=True"], 0),
+                   "0" * 16) == "5c01315dfabd"  # the default keeps the keys of bases cached before the option
+    assert main(["train-base", "adroit/Door", "--arch", "mlp", "--demos", str(door_file),
+                 "--set", "optim.obs_zscore=False", "--set", "optim.obs_std_floor=1.0"]) == 2
+    assert "optim.obs_std_floor applies to z-scored observations" in capsys.readouterr().err
+
+
 def test_checkpoint_near_takes_the_closest_success_and_the_earliest_on_a_tie(tmp_path):
     evals = [{"step": s, "success_once": v, "checkpoint": f"step{s}.pt"}
              for s, v in [(10, 0.25), (20, 0.75), (30, 0.5), (40, 0.75), (50, 1.0)]]
