@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -70,3 +72,35 @@ def test_the_selection_table_gives_each_checkpoints_samples_and_marks_the_best(t
     done = subprocess.run([sys.executable, "scripts/pin_base.py", "selection", str(tmp_path / "bet_evals.csv")],
                           cwd=ROOT, capture_output=True, text=True)
     assert done.stdout.splitlines()[2] == "| samples | 0.1M | 0.2M | 0.3M |"
+
+
+def _eval_protocol_bias():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("eval_protocol_bias", ROOT / "scripts/eval_protocol_bias.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_first_finished_protocol_counts_the_episodes_that_end_first():
+    first_finished_success = _eval_protocol_bias().first_finished_success
+    # env 0 ends a success at 10 and 20 and a failure at 320; env 1 a failure at 300
+    queues = [[(True, 10), (True, 10), (False, 300)], [(False, 300), (True, 10)]]
+    assert first_finished_success(queues, 3) == 2 / 3
+    assert first_finished_success(queues, 2) == 1.0
+    # both envs end an episode at step 300: the loop counts both
+    assert first_finished_success([[(True, 100), (False, 200)], [(False, 300)]], 2) == 1 / 3
+
+
+def test_the_protocol_over_counts_short_successes_only_when_few_episodes_per_env_are_counted():
+    import numpy as np
+
+    estimates = _eval_protocol_bias().protocol_estimates
+    success = np.array([True, False] * 50)
+    length = np.where(success, 20, 300)
+    # one episode of five envs: the first to finish is a success unless all five fail (1 - 0.5**5)
+    assert estimates(success, length, envs=5, count=1, draws=4000).mean() == pytest.approx(1 - 0.5 ** 5, abs=0.02)
+    # ten episodes per env: outcomes within an env do not depend on lengths; only the episodes still
+    # running at the stop (long failures, more often) are left out, a few points even at 15x lengths
+    assert 0.51 < estimates(success, length, envs=10, count=100, draws=2000).mean() < 0.56
