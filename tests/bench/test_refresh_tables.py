@@ -56,3 +56,17 @@ def test_the_last_three_tables_and_the_per_seed_block_are_refreshed_beside_the_f
     assert lines[6] == "| policy_decorator | 2 | 0.50 -> 0.60 ± 0.14 |"  # last three: 0.7 and 0.5
     assert lines[8:] == seeds[:3] + ["policy_decorator (mlp) seed=0: 0k 0.50, 100 0.60, 200 0.70, 300 0.80",
                                      "policy_decorator (mlp) seed=1: 0k 0.50, 100 0.20, 200 0.40, 300 0.90", "```"]
+
+
+def test_the_per_seed_lines_give_each_runs_mean_of_its_last_evaluations_when_asked(tmp_path):
+    steps = np.array([0, 100, 200, 300])
+    for seed, curve in enumerate([[0.5, 0.6, 0.7, 0.8], [0.5, 0.2, 0.4, 0.9]]):
+        write_run(tmp_path / "adroit/Pen/policy_decorator/mlp" / f"seed={seed}", "adroit/Pen", "policy_decorator",
+                  seed, np.array(curve), steps)
+    out = subprocess.run([sys.executable, "scripts/study_seeds.py", str(tmp_path), "--last", "3"],
+                         capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    assert out.splitlines() == ["policy_decorator (mlp) seed=0: mean of the last 3 0.70",
+                                "policy_decorator (mlp) seed=1: mean of the last 3 0.50"]
+    refused = subprocess.run([sys.executable, "scripts/study_seeds.py", str(tmp_path), "--last", "0"],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert refused.returncode == 2 and "--last must be >= 1" in refused.stderr
