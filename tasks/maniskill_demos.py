@@ -271,9 +271,10 @@ def _worker_pool(workers: int, env_id: str, control_mode: str) -> Iterator[Proce
         for process in processes:
             process.join()
         # Join the manager thread too: left running, it may close its wake-up pipe while the
-        # interpreter's exit hook writes to it (EBADF, a traceback at exit on CPython 3.11).
+        # interpreter's exit hook writes to it (EBADF, a traceback at exit on CPython 3.11). Its
+        # workers are gone, so it ends at once; the timeout only guards against a hang.
         if manager is not None:
-            manager.join()
+            manager.join(timeout=30)
 
 
 def _progress_bar(total: int, label: str, enabled: bool):
