@@ -17,6 +17,10 @@ from pathlib import Path
 from bench.results import scan_runs
 
 
+def _step_label(step: int) -> str:
+    return f"{step // 1000}k" if step % 1000 == 0 else f"{step:,}"
+
+
 def seed_lines(study: Path, column: str = "success_once", method: str | None = None,
                last: int | None = None) -> list[str]:
     lines = []
@@ -24,16 +28,14 @@ def seed_lines(study: Path, column: str = "success_once", method: str | None = N
     for run, evals in runs:
         if (method and run["method"] != method) or not evals:  # runs not started have nothing to show
             continue
-        values = []
-        for row in evals:
-            value = float(row.get(column) or "nan")
-            step = int(row["env_step"])
-            at = f"{step // 1000}k" if step % 1000 == 0 else f"{step:,}"
-            values.append(f"{at} " + ("-" if math.isnan(value) else f"{value:.2f}"))
         status = "" if run["status"] == "done" else f" ({run['status']})"
+        scores = [float(row.get(column) or "nan") for row in evals]
         if last is not None:
-            tail = [float(row.get(column) or "nan") for row in evals[-last:]]
-            values = [f"mean of the last {len(tail)} " + f"{sum(tail) / len(tail):.2f}"]
+            tail = scores[-last:]
+            values = [f"mean of the last {len(tail)} {sum(tail) / len(tail):.2f}"]
+        else:
+            values = [f"{_step_label(int(row['env_step']))} " + ("-" if math.isnan(v) else f"{v:.2f}")
+                      for row, v in zip(evals, scores)]
         lines.append(f"{run['method']} ({run['variant']}) seed={run['seed']}{status}: {', '.join(values)}")
     return lines
 
